@@ -1,0 +1,31 @@
+# The two set-up commands of the README:
+#   make demo   install into .venv and plan the bundled ulna example into out/
+#   make test   install into .venv with the test extras and run the default test suite
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+
+.PHONY: install install-test demo test test-slow bench
+install: $(BIN)/python
+	$(BIN)/pip install -q -e .
+
+install-test: $(BIN)/python
+	$(BIN)/pip install -q -e '.[test]'
+
+demo: install
+	$(BIN)/arxelctl plan examples/ulna/job.yaml --out out/
+
+# pytest exits 5 when it collects nothing: that is a failure here, not a pass.
+test: install-test
+	$(BIN)/python -m pytest; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected" >&2; exit 1; fi; exit $$rc
+
+test-slow: install-test
+	$(BIN)/python -m pytest -m slow
+
+bench: $(BIN)/python
+	$(BIN)/pip install -q -e '.[bench]'
+	$(BIN)/python benchmarks/discretise.py

@@ -1,0 +1,90 @@
+"""The arxel grid as a structure of numpy arrays.
+
+The base grid is a dense boolean ``inside[nx, ny, nz]``; cell (i, j, k) spans
+``[i·R, (i+1)·R)`` on each axis in the grid frame (the scaled mesh with its bounding-box
+minimum at the origin). Leaves form a linear octree: one row per leaf, with its level, its
+flat index on the grid of that level (shape ``n·2^level``), its parent base cell and named
+per-leaf fields. ``grid.json`` is only a presentation of this.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Per-leaf fields and their "unset" value; later stages fill shape, rotation and order.
+LEAF_FIELDS: dict[str, tuple[type, float]] = {
+    "density": (np.float32, 0.0),
+    "opacity": (np.float32, 0.0),
+    "region": (np.int16, -1),
+    "material": (np.int16, -1),
+    "shape": (np.int8, -1),
+    "rotation": (np.int16, -1),
+    "order": (np.int64, -1),
+}
+
+# The 8 corners of a unit cube, in the order x fastest, then y, then z.
+UNIT_CORNERS = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=np.float64)
+
+
+@dataclass
+class Leaves:
+    """Linear-octree rows: parallel arrays of equal length."""
+
+    base: np.ndarray  # int64, flat C-order index of the parent base cell
+    level: np.ndarray  # int8
+    index: np.ndarray  # int64, flat C-order index on the level grid
+    fields: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+
+@dataclass
+class Grid:
+    resolution_mm: float
+    origin_mm: np.ndarray  # (3,) scaled-mesh coordinates of the grid-frame origin
+    inside: np.ndarray  # bool (nx, ny, nz)
+    leaves: Leaves | None = None
+    regions: list[str] = field(default_factory=list)
+    materials: list[str] = field(default_factory=list)
+    info: dict = field(default_factory=dict)  # facts for report.json, keyed by section
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.inside.shape)
+
+    def base_centres(self, flat: np.ndarray | None = None) -> np.ndarray:
+        """Centres (mm, grid frame) of base cells, all of them or those at flat indices."""
+        if flat is None:
+            flat = np.arange(self.inside.size)
+        ijk = np.stack(np.unravel_index(flat, self.shape), axis=-1)
+        return (ijk + 0.5) * self.resolution_mm
+
+    def leaf_sizes(self) -> np.ndarray:
+        return self.resolution_mm / (2.0 ** self.leaves.level.astype(np.float64))
+
+    def leaf_ijk(self) -> np.ndarray:
+        """(n, 3) integer coordinates of each leaf on the grid of its own level."""
+        lv = self.leaves.level.astype(np.int64)
+        dims = np.asarray(self.shape, dtype=np.int64)[None, :] << lv[:, None]
+        idx = self.leaves.index
+        k = idx % dims[:, 2]
+        j = (idx // dims[:, 2]) % dims[:, 1]
+        i = idx // (dims[:, 2] * dims[:, 1])
+        return np.stack([i, j, k], axis=-1)
+
+    def leaf_centres(self) -> np.ndarray:
+        return (self.leaf_ijk() + 0.5) * self.leaf_sizes()[:, None]
+
+    def leaf_corners(self) -> np.ndarray:
+        """(n, 8, 3) boundary vertices of each leaf, the paper's eight coordinates."""
+        return (self.leaf_ijk()[:, None, :] + UNIT_CORNERS[None]) * self.leaf_sizes()[:, None, None]
+
+    def level_counts(self) -> dict[str, int]:
+        if self.leaves is None:
+            return {}
+        levels, counts = np.unique(self.leaves.level, return_counts=True)
+        return {str(int(lv)): int(c) for lv, c in zip(levels, counts)}

@@ -1,0 +1,196 @@
+"""The job file: a mesh, its units, the interesting areas and what to produce.
+
+Paths inside a job are relative to the job file. Region coordinates are in the mesh file's
+own frame and units, as a designer reads them off the model; the pipeline maps them with the
+same units, scale and translation as the mesh.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+from .errors import ArxelError, load_yaml, validate
+from .profile import Profile, load_profile
+
+UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
+MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".3mf")
+MAX_LEVEL = 4
+
+Point = Annotated[list[float], Field(min_length=3, max_length=3)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _existing_file(value: str, info: ValidationInfo, suffixes: tuple[str, ...] = MESH_SUFFIXES) -> str:
+    base = (info.context or {}).get("base_dir")
+    path = Path(value) if base is None or Path(value).is_absolute() else Path(base) / value
+    if Path(value).suffix.lower() not in suffixes:
+        raise ValueError(f"'{value}' is not a mesh format arxeld reads; use one of {', '.join(suffixes)}")
+    if base is not None and not path.is_file():
+        raise ValueError(f"mesh file '{path}' not found; paths are relative to the job file")
+    return value
+
+
+class Sphere(_Strict):
+    center: Point
+    radius: float = Field(gt=0)
+
+
+class Box(_Strict):
+    min: Point
+    max: Point
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if any(a >= b for a, b in zip(self.min, self.max)):
+            raise ValueError("box min must be below max on every axis")
+        return self
+
+
+class Spline(_Strict):
+    """A tube of ``radius`` around a polyline or a Catmull-Rom curve through ``points``."""
+
+    points: list[Point] = Field(min_length=2)
+    radius: float = Field(gt=0)
+    curve: Literal["catmull-rom", "polyline"] = "catmull-rom"
+
+
+class RegionMesh(_Strict):
+    path: str
+
+    @field_validator("path")
+    @classmethod
+    def _exists(cls, v: str, info: ValidationInfo) -> str:
+        return _existing_file(v, info)
+
+
+class Region(_Strict):
+    """One interesting area: exactly one volume, the level it asks for and its attributes."""
+
+    name: str | None = None
+    sphere: Sphere | None = None
+    box: Box | None = None
+    spline: Spline | None = None
+    mesh: RegionMesh | None = None
+    level: int = Field(ge=0, le=MAX_LEVEL)
+    density: Fraction | None = None
+    opacity: Fraction | None = None
+    material: str | None = None
+
+    @model_validator(mode="after")
+    def _one_volume(self):
+        given = [k for k in ("sphere", "box", "spline", "mesh") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError("a region needs exactly one of sphere, box, spline or mesh"
+                             + (f" (got {', '.join(given)})" if given else ""))
+        return self
+
+    @property
+    def kind(self) -> str:
+        return next(k for k in ("sphere", "box", "spline", "mesh") if getattr(self, k) is not None)
+
+
+class Defaults(_Strict):
+    """Attributes of arxels outside every region."""
+
+    density: Fraction = 0.3
+    opacity: Fraction = 0.5
+    material: str | None = None
+
+
+class Grammar(_Strict):
+    """Reserved for the grammar stage: which registered grammar and which of its 6 configurations."""
+
+    name: str = "basic"
+    configurations: list[Annotated[int, Field(ge=0, le=5)]] = Field(default=[0, 1, 2, 3, 4, 5], min_length=1)
+    rotations: list[Literal[0, 90, 180, 270]] = Field(default=[0, 90, 180, 270], min_length=1)
+
+
+class Budget(_Strict):
+    """Reserved for the budget stage: the material limit, as filament length or mass."""
+
+    max_filament_m: float | None = Field(None, gt=0)
+    max_mass_g: float | None = Field(None, gt=0)
+    seed: int = 0
+
+
+class Output(_Strict):
+    grid_json: bool = True
+    report_json: bool = True
+    gcode: bool = True
+    preview: bool = False
+
+
+STAGES = ("discretise", "subdivide", "grammar", "solve", "budget", "toolpath")
+
+
+class Stages(_Strict):
+    """Replacement plugins per stage, by plugin name or importable module."""
+
+    discretise: str | None = None
+    subdivide: str | None = None
+    grammar: str | None = None
+    solve: str | None = None
+    budget: str | None = None
+    toolpath: str | None = None
+
+
+class Job(_Strict):
+    mesh: str
+    units: Literal["mm", "cm", "m", "in"] = "mm"
+    scale: float = Field(1.0, gt=0)
+    resolution: float | None = Field(None, gt=0, description="arxel edge R in mm; default from the profile")
+    profile: str = "generic-marlin-delta"
+    defaults: Defaults = Defaults()
+    regions: list[Region] = []
+    grammar: Grammar = Grammar()
+    budget: Budget = Budget()
+    output: Output = Output()
+    stages: Stages = Stages()
+
+    @field_validator("mesh")
+    @classmethod
+    def _mesh_exists(cls, v: str, info: ValidationInfo) -> str:
+        return _existing_file(v, info)
+
+    @property
+    def mm_per_unit(self) -> float:
+        """Factor from mesh-file units to millimetres, scale included."""
+        return UNIT_MM[self.units] * self.scale
+
+
+class LoadedJob:
+    """A validated job with its resolved paths and profile."""
+
+    def __init__(self, job: Job, path: Path, profile: Profile):
+        self.job = job
+        self.path = path
+        self.dir = path.parent
+        self.profile = profile
+
+    def resolve(self, relative: str) -> Path:
+        p = Path(relative)
+        return p if p.is_absolute() else self.dir / p
+
+    @property
+    def resolution_mm(self) -> float:
+        return self.job.resolution or self.profile.resolution_mm
+
+
+def load_job(path: str | Path) -> LoadedJob:
+    """Read, validate and resolve a job file; any problem is an ArxelError naming file and key."""
+    path = Path(path).resolve()
+    job = validate(Job, load_yaml(path), path, context={"base_dir": path.parent})
+    profile = load_profile(job.profile, base_dir=path.parent, referrer=path)
+    loaded = LoadedJob(job, path, profile)
+    if loaded.resolution_mm < profile.nozzle.min_arxel_edge_mm:
+        raise ArxelError(path, "resolution", f"{loaded.resolution_mm} mm is below the smallest printable arxel "
+                         f"({profile.nozzle.min_arxel_edge_mm} mm for profile '{profile.name}')",
+                         f"use at least {profile.nozzle.min_arxel_edge_mm}")
+    return loaded

@@ -1,0 +1,99 @@
+"""The pipeline runner: calls the six stage hooks in order, times them and writes artifacts."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import pluggy
+
+from .errors import ArxelError
+from .gridjson import write_grid_json
+from .job import STAGES, LoadedJob
+from .pluginmanager import stage_caller
+
+Progress = Callable[[str, int, int], None]
+
+
+def _stage_args(stage: str, job: LoadedJob, grid, out_dir: Path, grammars: dict) -> dict:
+    args = {"job": job}
+    if stage != "discretise":
+        args["grid"] = grid
+    if stage == "grammar":
+        args["grammars"] = grammars
+    if stage == "toolpath":
+        args["out_dir"] = out_dir
+    return args
+
+
+def collect_grammars(pm: pluggy.PluginManager) -> dict:
+    grammars: dict = {}
+
+    def register(name: str, configurations) -> None:
+        if name in grammars:
+            raise ArxelError(None, "grammars", f"grammar '{name}' is registered twice", "rename one of them")
+        grammars[name] = configurations
+
+    pm.hook.arxel_register_grammars(register=register)
+    return grammars
+
+
+def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progress | None = None) -> dict:
+    """Run every stage that some plugin implements; return the report that was written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    grammars = collect_grammars(pm)
+    stages: dict[str, dict] = {}
+    grid = None
+    for i, stage in enumerate(STAGES):
+        if progress:
+            progress(stage, i, len(STAGES))
+        caller = stage_caller(pm, stage, getattr(job.job.stages, stage), job.path)
+        if caller is None:
+            stages[stage] = {"skipped": f"no plugin implements arxel_{stage}"}
+            continue
+        if grid is None and stage != "discretise":
+            raise ArxelError(job.path, f"stages.{stage}", "an earlier stage produced no grid", "check the discretise plugin")
+        t0 = time.perf_counter()
+        result = caller(**_stage_args(stage, job, grid, out_dir, grammars))
+        if result is None:
+            raise ArxelError(job.path, f"stages.{stage}", f"the {stage} plugin returned no grid",
+                             "fix the plugin: stage hooks must return the grid")
+        grid = result
+        impl = caller.get_hookimpls()[-1]
+        stages[stage] = {"seconds": round(time.perf_counter() - t0, 6), "plugin": impl.plugin_name}
+    if progress:
+        progress("write", len(STAGES), len(STAGES))
+    report = build_report(job, grid, stages)
+    if job.job.output.grid_json and grid is not None and grid.leaves is not None:
+        write_grid_json(grid, out_dir / "grid.json")
+    if job.job.output.report_json:
+        _write_json(out_dir / "report.json", report)
+    return report
+
+
+def build_report(job: LoadedJob, grid, stages: dict) -> dict:
+    report: dict = {"job": str(job.path), "profile": job.profile.name, "stages": stages}
+    if grid is not None:
+        report["arxels"] = {
+            "base_cells": int(grid.inside.size),
+            "base_inside": int(grid.inside.sum()),
+            "leaves": int(len(grid.leaves)) if grid.leaves is not None else None,
+            "by_level": grid.level_counts(),
+        }
+        report["grid"] = {
+            "origin_mm": [float(v) for v in grid.origin_mm],
+            "resolution_mm": grid.resolution_mm,
+            "shape": list(grid.shape),
+        }
+        report.update(grid.info)
+        report["warnings"] = list(grid.warnings)
+    return report
+
+
+def _write_json(path: Path, data: dict) -> None:
+    """Write via a temporary file so that a crash never leaves half a report."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)

@@ -1,0 +1,145 @@
+"""Printer profiles: the nozzle, filament, machine, motion and firmware facts of one printer.
+
+Profiles are YAML. Built-in ones ship as package data in ``arxeld.profiles`` and are named
+by file stem; any other profile is a path.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .errors import ArxelError, load_yaml, validate
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Nozzle(_Strict):
+    """The collision model of DESIGN.md: a cone of half-angle θ and height L on a tip of radius r."""
+
+    diameter_mm: float = Field(0.4, gt=0)
+    tip_outer_diameter_mm: float = Field(1.0, gt=0)
+    cone_half_angle_deg: float = Field(45.0, gt=0, lt=90)
+    cone_length_mm: float = Field(3.0, gt=0)
+    joint_radius_mm: float = Field(0.5, ge=0)
+    clearance_mm: float = Field(1.0, ge=0)
+
+    @property
+    def min_arxel_edge_mm(self) -> float:
+        """Smallest arxel a stroke can be printed in: the tip plus clearance from its neighbours."""
+        return self.tip_outer_diameter_mm + self.clearance_mm
+
+    @property
+    def cylinder_radius_mm(self) -> float:
+        return self.tip_outer_diameter_mm / 2 + self.cone_length_mm * math.tan(math.radians(self.cone_half_angle_deg))
+
+
+class Filament(_Strict):
+    diameter_mm: float = Field(1.75, gt=0)
+    density_g_cm3: float = Field(1.24, gt=0)
+    material: str = "PLA"
+
+
+class Machine(_Strict):
+    kind: Literal["delta"] = "delta"
+    build_radius_mm: float = Field(gt=0)
+    build_height_mm: float = Field(gt=0)
+
+
+class StrokeSpeeds(_Strict):
+    bottom: float = Field(5.0, gt=0)
+    up: float = Field(5.0, gt=0)
+    down: float = Field(5.0, gt=0)
+    flat: float = Field(5.0, gt=0)
+    travel: float = Field(100.0, gt=0)
+
+
+class StrokeFlows(_Strict):
+    bottom: float = Field(100.0, gt=0, le=400)
+    up: float = Field(100.0, gt=0, le=400)
+    down: float = Field(100.0, gt=0, le=400)
+    flat: float = Field(100.0, gt=0, le=400)
+
+
+class Wire(_Strict):
+    """Spatial-printing motion primitives; defaults are Cura Wire Printing's."""
+
+    strategy: Literal["compensate", "knot", "retract"] = "compensate"
+    line_width_mm: float = Field(0.4, gt=0)
+    dwell_up_s: float = Field(0.0, ge=0)
+    dwell_down_s: float = Field(0.0, ge=0)
+    dwell_flat_s: float = Field(0.1, ge=0)
+    ease_up_mm: float = Field(0.3, ge=0)
+    knot_mm: float = Field(0.6, ge=0)
+    fall_down_mm: float = Field(0.5, ge=0)
+    drag_along_mm: float = Field(0.6, ge=0)
+    straight_before_down_pct: float = Field(20.0, ge=0, le=100)
+    retract_mm: float = Field(1.0, ge=0)
+    retract_min_travel_mm: float = Field(1.5, ge=0)
+
+
+class Temperatures(_Strict):
+    hotend_c: float = Field(ge=0, le=320)
+    bed_c: float = Field(0, ge=0, le=150)
+
+
+class GcodeTemplates(_Strict):
+    start: str = ""
+    end: str = ""
+
+
+class Firmware(_Strict):
+    """What the host must know of the firmware to stream to it safely."""
+
+    flavor: Literal["marlin"] = "marlin"
+    baud: int = Field(250000, gt=0)
+    rx_buffer_bytes: int = Field(128, ge=32)
+    bufsize: int = Field(4, ge=1)
+    max_cmd_size: int = Field(96, ge=32)
+    advanced_ok: bool = False
+    emergency_parser: bool = False
+
+
+class Profile(_Strict):
+    name: str
+    description: str = ""
+    resolution_mm: float = Field(gt=0, description="default arxel edge R when a job gives none")
+    nozzle: Nozzle = Nozzle()
+    filament: Filament = Filament()
+    machine: Machine
+    speeds_mm_s: StrokeSpeeds = StrokeSpeeds()
+    flow_pct: StrokeFlows = StrokeFlows()
+    wire: Wire = Wire()
+    temperatures: Temperatures
+    gcode: GcodeTemplates = GcodeTemplates()
+    firmware: Firmware = Firmware()
+
+
+def builtin_names() -> list[str]:
+    """Names of the profiles shipped with arxeld."""
+    return sorted(p.name[:-5] for p in resources.files("arxeld.profiles").iterdir() if p.name.endswith(".yaml"))
+
+
+def builtin_path(name: str) -> Path:
+    return Path(str(resources.files("arxeld.profiles") / f"{name}.yaml"))
+
+
+def load_profile(ref: str | Path, base_dir: Path | None = None, key: str = "profile", referrer: Path | None = None) -> Profile:
+    """Load a profile by built-in name or path (relative to ``base_dir``)."""
+    ref = str(ref)
+    if ref in builtin_names():
+        path = builtin_path(ref)
+    else:
+        path = Path(ref)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        if not path.is_file():
+            raise ArxelError(referrer, key, f"no built-in profile or file named '{ref}'",
+                             "use one of " + ", ".join(builtin_names()) + " or a path to a profile YAML")
+    return validate(Profile, load_yaml(path), path)

@@ -1,0 +1,39 @@
+"""Built-in discretise stage: mesh to base grid with a scanline inside test."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from arxeld.grid import Grid
+from arxeld.hookspecs import hookimpl
+from arxeld.inside import inside_cells
+from arxeld.meshio import load_mesh, unit_warnings
+
+
+@hookimpl
+def arxel_discretise(job):
+    mesh_path = job.resolve(job.job.mesh)
+    mesh = load_mesh(mesh_path, job.job.mm_per_unit, job_file=job.path)
+    origin = mesh.bounds[0].copy()
+    resolution = job.resolution_mm
+    shape = tuple(max(1, int(np.ceil(e / resolution))) for e in mesh.extents)
+    closed = bool(mesh.is_watertight and mesh.is_winding_consistent)
+    # Bodies by shared edges, so that stray loose faces count, as a CAD tool shows them.
+    bodies = len(trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1))
+    inside, how = inside_cells(mesh.triangles - origin, resolution, shape, closed)
+    grid = Grid(resolution_mm=resolution, origin_mm=origin, inside=inside)
+    grid.info["mesh"] = {
+        "path": str(mesh_path),
+        "faces": int(len(mesh.faces)),
+        "watertight": bool(mesh.is_watertight),
+        "winding_consistent": bool(mesh.is_winding_consistent),
+        "bodies": bodies,
+        "extents_mm": [float(e) for e in mesh.extents],
+    }
+    grid.info["discretise"] = how
+    grid.warnings.extend(unit_warnings(mesh.extents, job.job.units))
+    if not closed:
+        grid.warnings.append(f"mesh is not watertight ({bodies} bodies): cells where the ray "
+                             "directions disagree were decided by the generalised winding number")
+    return grid

@@ -1,0 +1,61 @@
+# A generic Marlin delta, as Marlin's own example configuration describes it.
+# Sources:
+#   machine, firmware, temperatures: Marlin's distilled configuration for the generic
+#     delta example (MarlinBuilds builds/delta/generic/Config.h): PRINTABLE_RADIUS 140.0,
+#     DELTA_HEIGHT 250.00, BAUDRATE 250000, BUFSIZE 4, MAX_CMD_SIZE 96, no ADVANCED_OK,
+#     no EMERGENCY_PARSER, PREHEAT_1 (PLA) 180 °C hotend / 70 °C bed.
+#   rx_buffer_bytes: Marlin's AVR serial RX ring buffer default, 128 bytes.
+#   nozzle, speeds, flows, wire: Cura Wire Printing defaults (DESIGN.md), 0.4 mm nozzle.
+#   filament: 1.75 mm PLA, 1.24 g/cm³.
+name: generic-marlin-delta
+description: Marlin's generic delta example (Ø280 mm bed, 250 mm tall) at 250000 baud
+resolution_mm: 8.0
+nozzle:
+  diameter_mm: 0.4
+  tip_outer_diameter_mm: 1.0
+  cone_half_angle_deg: 45.0
+  cone_length_mm: 3.0
+  joint_radius_mm: 0.5
+  clearance_mm: 1.0
+filament: {diameter_mm: 1.75, density_g_cm3: 1.24, material: PLA}
+machine: {kind: delta, build_radius_mm: 140.0, build_height_mm: 250.0}
+speeds_mm_s: {bottom: 5, up: 5, down: 5, flat: 5, travel: 100}
+flow_pct: {bottom: 100, up: 100, down: 100, flat: 100}
+wire:
+  strategy: compensate
+  line_width_mm: 0.4
+  dwell_up_s: 0.0
+  dwell_down_s: 0.0
+  dwell_flat_s: 0.1
+  ease_up_mm: 0.3
+  knot_mm: 0.6
+  fall_down_mm: 0.5
+  drag_along_mm: 0.6
+  straight_before_down_pct: 20
+  retract_mm: 1.0
+  retract_min_travel_mm: 1.5
+temperatures: {hotend_c: 180, bed_c: 70}
+gcode:
+  start: |
+    G21
+    G90
+    M82
+    M140 S{bed_c}
+    M104 S{hotend_c}
+    G28
+    M190 S{bed_c}
+    M109 S{hotend_c}
+    G92 E0
+  end: |
+    M104 S0
+    M140 S0
+    G28
+    M84
+firmware:
+  flavor: marlin
+  baud: 250000
+  rx_buffer_bytes: 128
+  bufsize: 4
+  max_cmd_size: 96
+  advanced_ok: false
+  emergency_parser: false

@@ -1,0 +1,80 @@
+"""`arxelctl plan` end to end on the bundled ulna example, as a new user runs it."""
+
+import json
+
+import jsonschema
+import numpy as np
+import trimesh
+
+from arxeld import gridjson
+
+from conftest import EXAMPLES, MESHES, run_cli
+
+
+def test_plan_ulna_example_writes_grid_and_report(tmp_path):
+    out = tmp_path / "out"
+    result = run_cli("plan", EXAMPLES / "ulna" / "job.yaml", "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert "skipped (no plugin yet): grammar, solve, budget, toolpath" in result.stdout
+    report = json.loads((out / "report.json").read_text())
+    grid = json.loads((out / "grid.json").read_text())
+    jsonschema.validate(grid, gridjson.schema())
+
+    a = report["arxels"]
+    assert a["base_cells"] == np.prod(report["grid"]["shape"])
+    assert 0 < a["base_inside"] < a["base_cells"]
+    assert a["leaves"] == len(grid["arxels"]) == sum(a["by_level"].values())
+    assert set(a["by_level"]) == {"0", "1", "2"}
+    assert report["grid"]["resolution_mm"] == 8.0
+    assert report["mesh"] == report["mesh"] | {"watertight": False, "bodies": 6}
+    assert set(report["stages"]) == {"discretise", "subdivide", "grammar", "solve", "budget", "toolpath"}
+    assert report["stages"]["discretise"]["seconds"] >= 0
+    assert report["stages"]["toolpath"] == {"skipped": "no plugin implements arxel_toolpath"}
+    assert isinstance(report["warnings"], list)
+    assert sorted(p.name for p in out.iterdir()) == ["grid.json", "report.json"]  # no placeholders
+
+    # The extents after units and the 2/3 scale, and the origin at the scaled bounding-box minimum.
+    raw = trimesh.load(MESHES / "ulna.stl")
+    assert np.allclose(report["grid"]["origin_mm"], raw.bounds[0] * 1000 * 0.6667)
+    assert report["grid"]["shape"] == [int(np.ceil(e * 1000 * 0.6667 / 8.0)) for e in raw.extents]
+
+    # Level-2 arxels are the notch sphere's, with its attributes; sizes follow the level.
+    for arxel in grid["arxels"]:
+        assert arxel["size"] == 8.0 / 2 ** arxel["level"]
+        v = np.array(arxel["vertices"])
+        assert np.allclose(v.mean(axis=0), arxel["centre"]) and np.allclose(np.ptp(v, axis=0), arxel["size"])
+        if arxel["level"] == 2:
+            assert arxel["region"] == "radial-notch" and arxel["density"] == 0.8
+        if arxel["region"] is None:
+            assert arxel["level"] == 0 and arxel["density"] == 0.3
+
+
+def test_wrong_units_warn_without_failing(tmp_path):
+    job = tmp_path / "job.yaml"
+    job.write_text(f"mesh: {MESHES / 'metacarpal3.stl'}\nunits: mm\nresolution: 2\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    assert "warning:" in result.stderr and "set units: m" in result.stderr
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert any("set units: m" in w for w in report["warnings"])
+
+
+def test_inside_out_mesh_is_flipped(tmp_path):
+    box = trimesh.creation.box(extents=(30.0, 30.0, 30.0))
+    box.invert()
+    box.export(tmp_path / "box.stl")
+    job = tmp_path / "job.yaml"
+    job.write_text("mesh: box.stl\nresolution: 10\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["arxels"]["base_inside"] == 27
+
+
+def test_unreadable_mesh_is_one_line_exit_2(tmp_path):
+    (tmp_path / "broken.stl").write_bytes(b"solid nothing\nthis is not an stl\n")
+    job = tmp_path / "job.yaml"
+    job.write_text("mesh: broken.stl\nresolution: 10\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.startswith(f"error: {job}: mesh: ")

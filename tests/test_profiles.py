@@ -1,0 +1,35 @@
+import yaml
+
+from arxeld.profile import Profile, builtin_names, load_profile
+
+from conftest import run_cli
+
+
+def test_at_least_two_builtin_delta_profiles_validate():
+    names = builtin_names()
+    assert {"anycubic-kossel", "generic-marlin-delta"} <= set(names)
+    for name in names:
+        p = load_profile(name)
+        assert isinstance(p, Profile) and p.machine.kind == "delta" and p.name == name
+
+
+def test_profile_numbers_from_marlin_configs():
+    kossel = load_profile("anycubic-kossel")
+    assert (kossel.firmware.baud, kossel.firmware.bufsize, kossel.machine.build_radius_mm) == (115200, 4, 90.0)
+    generic = load_profile("generic-marlin-delta")
+    assert (generic.firmware.baud, generic.machine.build_radius_mm, generic.machine.build_height_mm) == (250000, 140.0, 250.0)
+
+
+def test_cli_profiles_list_show_validate(tmp_path):
+    listed = run_cli("profiles", "list")
+    assert listed.returncode == 0 and "anycubic-kossel" in listed.stdout
+    shown = run_cli("profiles", "show", "anycubic-kossel")
+    assert shown.returncode == 0
+    data = yaml.safe_load(shown.stdout)
+    assert data["firmware"]["baud"] == 115200 and data["wire"]["dwell_flat_s"] == 0.1
+    good = tmp_path / "mine.yaml"
+    good.write_text(shown.stdout)
+    assert run_cli("profiles", "validate", good).returncode == 0
+    good.write_text(shown.stdout.replace("cone_half_angle_deg: 45.0", "cone_half_angle_deg: 95"))
+    bad = run_cli("profiles", "validate", good)
+    assert bad.returncode == 2 and "nozzle.cone_half_angle_deg" in bad.stderr and "less than 90" in bad.stderr

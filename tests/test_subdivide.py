@@ -1,0 +1,102 @@
+"""Subdivision: leaves = 8^L per marked arxel, attributes, priorities and the nozzle cap."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from arxeld.job import load_job
+from arxeld.pipeline import run
+from arxeld.pluginmanager import make_plugin_manager
+
+
+@pytest.fixture
+def cube_job(tmp_path):
+    """A 40 mm cube in cm (4 cm), R = 8 mm: 5 x 5 x 5 base cells, all inside."""
+    cube = trimesh.creation.box(extents=(4.0, 4.0, 4.0))
+    cube.apply_translation((10.0, 20.0, 30.0))  # file frame is not at the origin
+    cube.export(tmp_path / "cube.stl")
+
+    def make(regions: str, resolution: float = 8, extra: str = ""):
+        p = tmp_path / "job.yaml"
+        p.write_text(f"mesh: cube.stl\nunits: cm\nresolution: {resolution}\nprofile: generic-marlin-delta\n"
+                     f"defaults: {{density: 0.25, opacity: 0.4}}\n{extra}regions:\n{regions}")
+        return load_job(p)
+
+    return make
+
+
+def _plan(job, tmp_path):
+    pm = make_plugin_manager(entry_points=False)
+    report = run(job, pm, tmp_path / "out")
+    return report
+
+
+def _grid(job):
+    pm = make_plugin_manager(entry_points=False)
+    grid = pm.hook.arxel_discretise(job=job)
+    return pm.hook.arxel_subdivide(job=job, grid=grid)
+
+
+@pytest.mark.parametrize("level", [0, 1, 2])
+def test_leaf_count_is_8_to_the_level_per_marked_arxel(cube_job, level):
+    # A box region in file units (cm) covering the x < 1.6 cm slab: 2 of 5 columns along x.
+    job = cube_job(f"  - box: {{min: [7.9, 17.9, 27.9], max: [9.3, 22.1, 32.1]}}\n    level: {level}\n")
+    grid = _grid(job)
+    assert grid.shape == (5, 5, 5) and grid.inside.all()
+    marked = 2 * 5 * 5
+    assert len(grid.leaves) == marked * 8 ** level + (125 - marked)
+    by_base = np.bincount(grid.leaves.base, minlength=125)
+    levels_of_base = np.zeros(125, int)
+    levels_of_base[grid.leaves.base] = grid.leaves.level
+    assert set(by_base[levels_of_base == level]) == {8 ** level}
+
+
+def test_children_tile_their_parent(cube_job):
+    job = cube_job("  - sphere: {center: [10, 20, 30], radius: 0.5}\n    level: 2\n")
+    grid = _grid(job)
+    fine = grid.leaves.level == 2
+    centres = grid.leaf_centres()[fine]
+    parents = grid.base_centres(grid.leaves.base[fine])
+    assert np.all(np.abs(centres - parents) < grid.resolution_mm / 2)
+    assert np.allclose(grid.leaf_sizes()[fine], 2.0)
+    # Every child position inside each parent occurs exactly once.
+    assert len(np.unique(grid.leaves.index[fine])) == fine.sum() == 64
+
+
+def test_highest_level_wins_and_attributes_follow_the_region(cube_job):
+    job = cube_job(
+        "  - name: big\n    box: {min: [7, 17, 27], max: [13, 23, 33]}\n    level: 1\n    density: 0.5\n"
+        "  - name: core\n    sphere: {center: [10, 20, 30], radius: 0.3}\n    level: 2\n    density: 0.9\n"
+        "    opacity: 1.0\n    material: TPU\n")
+    grid = _grid(job)
+    core = grid.leaves.fields["region"] == grid.regions.index("core")
+    assert set(grid.leaves.level[core]) == {2}
+    assert np.allclose(grid.leaves.fields["density"][core], 0.9)
+    assert {grid.materials[m] for m in grid.leaves.fields["material"][core]} == {"TPU"}
+    big = grid.leaves.fields["region"] == grid.regions.index("big")
+    assert set(grid.leaves.level[big]) == {1} and np.allclose(grid.leaves.fields["opacity"][big], 0.4)
+    assert set(grid.leaves.fields["shape"]) == {-1}  # not the subdivide stage's business
+
+
+def test_level_is_capped_by_the_nozzle_and_the_report_says_so(cube_job, tmp_path):
+    # R = 8 mm and a 2 mm minimum arxel: level 3 (1 mm) is capped to level 2.
+    job = cube_job("  - name: tip\n    sphere: {center: [10, 20, 30], radius: 0.5}\n    level: 3\n")
+    report = _plan(job, tmp_path)
+    assert report["subdivide"]["level_cap"] == 2
+    assert report["subdivide"]["capped_base_arxels"] == 1
+    assert report["arxels"]["by_level"] == {"0": 124, "2": 64}
+    assert any("capped at level 2" in w and "'tip'" in w for w in report["warnings"])
+
+
+def test_spline_and_mesh_regions(cube_job, tmp_path):
+    inner = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    inner.apply_translation((10.0, 20.0, 30.0))
+    inner.export(tmp_path / "inner.stl")
+    job = cube_job("  - spline: {points: [[8.4, 17.8, 28.4], [8.4, 22.2, 28.4]], radius: 0.2, curve: polyline}\n"
+                   "    level: 1\n  - mesh: {path: inner.stl}\n    level: 2\n")
+    grid = _grid(job)
+    counts = grid.level_counts()
+    # The spline runs along y through the row of centres at x = z = 4 mm: 5 base cells.
+    assert counts["1"] == 5 * 8
+    # The 1 cm inner cube holds exactly the centre cell (centre at 20 mm, 10 mm wide).
+    assert counts["2"] == 64
