@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+import signal
 import sys
 from pathlib import Path
 
@@ -65,6 +65,47 @@ def schema(name: str = typer.Argument("grid", help="which schema: grid")) -> Non
     if name != "grid":
         raise ArxelError(None, "schema", f"no schema named '{name}'", "use: arxelctl schema grid")
     out.print_json(data=gridjson.schema())
+
+
+@app.command()
+def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
+         port: str = typer.Option(..., "--port", "-p", help="serial device or pyserial URL (/dev/ttyACM0, socket://, mock://)"),
+         baud: int = typer.Option(None, "--baud", "-b", help="baud rate [default: the profile's]"),
+         profile: str = typer.Option("generic-marlin-delta", "--profile", help="printer profile: RX buffer, baud"),
+         flow: str = typer.Option("auto", "--flow", help="auto | rx_bytes | stop_and_wait"),
+         ok_timeout: float = typer.Option(4.0, "--ok-timeout", help="seconds without a reply before poking with M105")) -> None:
+    """Stream a G-code file straight to a port, without the daemon (bring-up and debugging)."""
+    from .gcode.lines import clean
+    from .gcode.protocol import LinkSettings
+    from .serial_link import SerialLink, open_port
+
+    if not gcode.is_file():
+        raise ArxelError(gcode, None, "file not found", "check the path of the G-code file")
+    prof = load_profile(profile, base_dir=Path.cwd(), key="--profile")
+    if flow not in ("auto", "rx_bytes", "stop_and_wait"):
+        raise ArxelError(None, "--flow", f"unknown flow control '{flow}'", "use auto, rx_bytes or stop_and_wait")
+    try:
+        commands = [c for c in (clean(l) for l in gcode.read_text(encoding="ascii").splitlines()) if c]
+    except UnicodeDecodeError as exc:
+        raise ArxelError(gcode, f"byte {exc.start}", "not ASCII G-code", "export the G-code as plain ASCII") from None
+    settings = LinkSettings(rx_buffer_bytes=prof.firmware.rx_buffer_bytes, flow=flow, ok_timeout_s=ok_timeout)
+    link = SerialLink(open_port(port, baud or prof.firmware.baud), settings,
+                      log=lambda text: err.print(f"[dim]{text}[/]", highlight=False))
+    with Progress(TextColumn("streaming"), BarColumn(), TextColumn("{task.completed}/{task.total} lines"),
+                  TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as bar:
+        task = bar.add_task("send", total=len(commands))
+        previous = signal.signal(signal.SIGINT, lambda *_: link.cancel("interrupted (Ctrl-C)"))
+        try:
+            result = link.run_job(commands, on_progress=lambda s: bar.update(task, completed=s.job_lines_sent))
+        finally:
+            signal.signal(signal.SIGINT, previous)
+    link.port.close()
+    s = result.stats
+    out.print(f"{result.lines} lines in {result.seconds:.2f} s ({result.lines / max(result.seconds, 1e-9):.0f} lines/s), "
+              f"{s.resent} resent, {s.resend_requests} resend requests, {s.timeouts} timeouts", highlight=False)
+    if not result.finished:
+        raise ArxelError(port, None, f"job aborted: {result.reason}", "see the messages above; the heaters were "
+                         "commanded off where the port still worked")
 
 
 @profiles_app.command("list")

@@ -1,0 +1,168 @@
+"""Numbered lines out, firmware replies in: formatting and parsing, nothing else."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+
+def checksum(data: bytes) -> int:
+    """Marlin's checksum: the XOR of every byte before the ``*``."""
+    cs = 0
+    for b in data:
+        cs ^= b
+    return cs
+
+
+def numbered(n: int, command: str) -> bytes:
+    """``N<n> <command>*<checksum>\\n`` as bytes."""
+    body = f"N{n} {command}".encode("ascii")
+    return body + b"*%d\n" % checksum(body)
+
+
+def clean(line: str) -> str:
+    """Strip comments and surrounding whitespace; ``""`` means nothing to send."""
+    return line.split(";", 1)[0].strip()
+
+
+LONG_COMMANDS = frozenset({"G4", "G28", "G29", "M109", "M190", "M191", "M400", "M600", "M303"})
+
+
+def command_word(command: str) -> str:
+    head = command.split(None, 1)[0].upper() if command else ""
+    return head
+
+
+def is_long(command: str) -> bool:
+    """Commands the firmware may legitimately take minutes over (no ok timeout for them)."""
+    return command_word(command) in LONG_COMMANDS
+
+
+# --- replies -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Ok:
+    line: int | None = None  # ADVANCED_OK: last line number the firmware accepted
+    planner_free: int | None = None
+    buffer_free: int | None = None
+
+
+@dataclass(frozen=True)
+class Resend:
+    line: int
+
+
+@dataclass(frozen=True)
+class LineError:
+    """One of the line-level errors that come with a resend request."""
+
+    kind: str  # checksum | line_number | no_checksum | no_line_number
+    last_line: int | None
+    text: str
+
+
+@dataclass(frozen=True)
+class FirmwareError:
+    text: str
+
+
+@dataclass(frozen=True)
+class Halted:
+    text: str
+
+
+@dataclass(frozen=True)
+class Busy:
+    text: str
+
+
+@dataclass(frozen=True)
+class Wait:
+    pass
+
+
+@dataclass(frozen=True)
+class Start:
+    pass
+
+
+@dataclass(frozen=True)
+class Temperatures:
+    readings: dict = field(default_factory=dict)  # {"T": (actual, target), "B": (...)}
+
+
+@dataclass(frozen=True)
+class Capability:
+    name: str
+    enabled: bool
+
+
+@dataclass(frozen=True)
+class Message:
+    """Anything else the firmware says (echo:, FIRMWARE_NAME:, unknown lines)."""
+
+    text: str
+
+
+_OK_ARGS = re.compile(r"\b([NPB])(\d+)")
+_RESEND = re.compile(r"^(?:Resend:\s*|rs\s+N?)(\d+)\s*$", re.IGNORECASE)
+_LAST_LINE = re.compile(r"Last Line:\s*(\d+)")
+_TEMP = re.compile(r"\b(T\d*|B|C|P|R):\s*(-?\d+(?:\.\d+)?)(?:\s*/\s*(-?\d+(?:\.\d+)?))?")
+_LINE_ERRORS = (
+    ("checksum mismatch", "checksum"),
+    ("line number is not last line number+1", "line_number"),
+    ("no checksum with line number", "no_checksum"),
+    ("no line number with checksum", "no_line_number"),
+)
+
+
+def _temperatures(text: str) -> Temperatures | None:
+    found = {k: (float(a), float(t) if t else None) for k, a, t in _TEMP.findall(text)}
+    return Temperatures(found) if found else None
+
+
+def _ok(rest: str) -> Ok:
+    args = {k: int(v) for k, v in _OK_ARGS.findall(rest)}
+    if "N" in args:
+        return Ok(args.get("N"), args.get("P"), args.get("B"))
+    return Ok()
+
+
+def parse_reply(line: str) -> list:
+    """Parse one reply line (without the newline) into reply objects, in the order they apply."""
+    text = line.strip().strip("\x00")
+    if not text:
+        return []
+    low = text.lower()
+    if low == "ok" or low.startswith("ok "):
+        rest = text[2:]
+        temps = _temperatures(rest)
+        return [_ok(rest)] + ([temps] if temps else [])
+    if low.endswith("ok") and ("t:" in low or "b:" in low):  # an ok glued to a report's end
+        temps = _temperatures(text[:-2])
+        return ([temps] if temps else []) + [Ok()]
+    m = _RESEND.match(text)
+    if m:
+        return [Resend(int(m.group(1)))]
+    if low.startswith("error:") or low.startswith("!!"):
+        if "halted" in low or "kill()" in low:
+            return [Halted(text)]
+        for words, kind in _LINE_ERRORS:
+            if words in low:
+                ll = _LAST_LINE.search(text)
+                return [LineError(kind, int(ll.group(1)) if ll else None, text)]
+        return [FirmwareError(text)]
+    if "busy:" in low:
+        return [Busy(text)]
+    if low == "wait":
+        return [Wait()]
+    if low == "start":
+        return [Start()]
+    if low.startswith("cap:"):
+        parts = text.split(":")
+        if len(parts) >= 3:
+            return [Capability(parts[1].strip().upper(), parts[2].strip() == "1")]
+    temps = _temperatures(text)
+    if temps and (low.startswith("t:") or low.startswith("b:") or " t:" in low):
+        return [temps]
+    return [Message(text)]

@@ -1,0 +1,42 @@
+"""``arxeld-mock``: a simulated Marlin on a pseudo-terminal, for bring-up without a printer."""
+
+from __future__ import annotations
+
+import signal
+import sys
+
+import typer
+
+from .firmware import MockSettings
+from .server import MockServer
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command()
+def serve(settings: str = typer.Argument("", help="mock settings as a query string, e.g. 'baud=250000&corrupt_rx=1e-3'"),
+          pty: bool = typer.Option(True, "--pty", help="serve on a new pseudo-terminal and print its path (the only mode)"),
+          log: str = typer.Option(None, "--log", help="append every executed command to this file")) -> None:
+    """Run a simulated Marlin until interrupted; a host opens the printed tty like a USB printer."""
+    try:
+        parsed = MockSettings.from_query(settings)
+    except ValueError as exc:
+        typer.echo(f"error: settings: {exc} (fix: see `arxeld-mock --help` and DESIGN.md 'Mock printer')", err=True)
+        raise typer.Exit(2)
+    server = MockServer(parsed, log_path=log)
+    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    print(server.path, flush=True)
+    try:
+        server.serve()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
