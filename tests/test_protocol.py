@@ -1,0 +1,392 @@
+"""The sans-IO host protocol, h11-style: every reply form, every split, every fault path."""
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from arxeld.gcode import lines as L
+from arxeld.gcode.protocol import (FirmwareSaid, HostProtocol, JobAborted, JobFinished, LinkSettings, Ready,
+                                   TemperatureReport, TimedOut)
+from arxeld.mock.firmware import MockSettings
+
+from simulate import executed_moves, moves, simulate
+
+SYNC = b"N0 M110 N0*125\n"
+
+
+# --- lines ---------------------------------------------------------------------------------
+
+def test_checksum_and_line_format():
+    assert L.numbered(0, "M110 N0") == SYNC
+    line = L.numbered(12, "G1 X1.5 Y2")
+    body, cs = line[:-1].rsplit(b"*", 1)
+    assert int(cs) == L.checksum(body) and body == b"N12 G1 X1.5 Y2"
+    assert L.clean("  G1 X1 ; travel ") == "G1 X1" and L.clean("; only a comment") == ""
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("ok", [L.Ok()]),
+    ("ok N42 P15 B3", [L.Ok(42, 15, 3)]),
+    ("ok T:200.5 /210.0 B:60.0 /60.0 @:127 B@:0", [L.Ok(), L.Temperatures({"T": (200.5, 210.0), "B": (60.0, 60.0)})]),
+    ("T:200.5 /210.0 B:60.0 /60.0 @:127 B@:0ok", [L.Temperatures({"T": (200.5, 210.0), "B": (60.0, 60.0)}), L.Ok()]),
+    (" T:21.0 /0.0 B:20.5 /0.0 @:0 B@:0", [L.Temperatures({"T": (21.0, 0.0), "B": (20.5, 0.0)})]),
+    ("Resend: 17", [L.Resend(17)]),
+    ("Resend:17", [L.Resend(17)]),
+    ("rs N17", [L.Resend(17)]),
+    ("rs 17", [L.Resend(17)]),
+    ("Error:checksum mismatch, Last Line: 16", [L.LineError("checksum", 16, "Error:checksum mismatch, Last Line: 16")]),
+    ("Error:Line Number is not Last Line Number+1, Last Line: 16",
+     [L.LineError("line_number", 16, "Error:Line Number is not Last Line Number+1, Last Line: 16")]),
+    ("Error:No Checksum with line number, Last Line: 16",
+     [L.LineError("no_checksum", 16, "Error:No Checksum with line number, Last Line: 16")]),
+    ("echo:busy: processing", [L.Busy("echo:busy: processing")]),
+    ("busy: processing", [L.Busy("busy: processing")]),
+    ("wait", [L.Wait()]),
+    ("start", [L.Start()]),
+    ("Error:Printer halted. kill() called!", [L.Halted("Error:Printer halted. kill() called!")]),
+    ("Error:Thermal Runaway, system stopped! Heater_ID: 0", [L.FirmwareError("Error:Thermal Runaway, system stopped! Heater_ID: 0")]),
+    ("Cap:AUTOREPORT_TEMP:1", [L.Capability("AUTOREPORT_TEMP", True)]),
+    ("Cap:EMERGENCY_PARSER:0", [L.Capability("EMERGENCY_PARSER", False)]),
+    ("echo:Unknown command: \"G999\"", [L.Message("echo:Unknown command: \"G999\"")]),
+    ("", []),
+    ("o\x97", [L.Message("o\x97")]),
+])
+def test_every_reply_form(text, expected):
+    assert L.parse_reply(text) == expected
+
+
+# --- helpers ---------------------------------------------------------------------------------
+
+def ready_host(**kw) -> HostProtocol:
+    host = HostProtocol(LinkSettings(**kw))
+    host.connect(0.0)
+    host.receive_data(b"start\n", 0.0)
+    assert host.data_to_send(0.0) == SYNC + SYNC
+    events = host.receive_data(b"ok\nok\n", 0.0)
+    assert any(isinstance(e, Ready) for e in events)
+    assert host.data_to_send(0.0) == L.numbered(1, "M115")
+    host.receive_data(b"FIRMWARE_NAME:Marlin\nCap:AUTOREPORT_TEMP:0\nok\n", 0.0)
+    return host
+
+
+def sent_lines(data: bytes) -> list[int]:
+    return [int(x.split(b" ", 1)[0][1:]) for x in data.splitlines() if x.startswith(b"N")]
+
+
+# --- connection ---------------------------------------------------------------------------
+
+def test_waits_for_start_then_resyncs_twice():
+    host = HostProtocol()
+    host.connect(0.0)
+    assert host.data_to_send(0.0) == b""
+    host.receive_data(b"echo: boot banner\nsta", 0.1)
+    assert host.data_to_send(0.1) == b""
+    host.receive_data(b"rt\n", 0.2)
+    assert host.data_to_send(0.2) == SYNC + SYNC
+
+
+def test_connect_timeout_resyncs_without_start():
+    host = HostProtocol(LinkSettings(connect_timeout_s=2.0))
+    host.connect(0.0)
+    host.poll(1.9)
+    assert host.data_to_send(1.9) == b""
+    host.poll(2.0)
+    assert host.data_to_send(2.0) == SYNC + SYNC
+
+
+def test_capabilities_choose_autoreport_over_polling():
+    host = HostProtocol(LinkSettings(temperature_interval_s=2.0))
+    host.connect(0.0)
+    host.receive_data(b"start\n", 0.0)
+    host.data_to_send(0.0)
+    host.receive_data(b"ok\nok\n", 0.0)
+    host.data_to_send(0.0)  # M115
+    host.receive_data(b"Cap:AUTOREPORT_TEMP:1\nok\n", 0.1)
+    assert host.data_to_send(0.1) == L.numbered(2, "M155 S2")
+    events = host.receive_data(b"ok\n T:20.0 /0.0 B:20.0 /0.0 @:0 B@:0\n", 0.2)
+    assert TemperatureReport({"T": (20.0, 0.0), "B": (20.0, 0.0)}) in events
+    host.poll(10.0)
+    assert b"M105" not in host.data_to_send(10.0)
+
+
+def test_polls_m105_without_autoreport():
+    host = ready_host(temperature_interval_s=2.0)
+    host.poll(0.5)
+    assert host.data_to_send(0.5) == b""
+    host.poll(2.0)
+    assert host.data_to_send(2.0) == L.numbered(2, "M105")
+
+
+# --- flow control ---------------------------------------------------------------------------
+
+def test_rx_byte_window_never_overfills_the_firmware_buffer():
+    host = ready_host(rx_buffer_bytes=128)
+    host.start_job(moves(50), 0.0)
+    data = host.data_to_send(0.0)
+    assert 0 < len(data) <= 127
+    assert len(data) + len(L.numbered(len(sent_lines(data)) + 2, moves(50)[len(sent_lines(data))])) > 127
+    assert host.data_to_send(0.0) == b""  # window full
+    host.receive_data(b"ok\n", 0.01)
+    more = host.data_to_send(0.01)
+    assert len(sent_lines(more)) >= 1
+
+
+def test_stop_and_wait_sends_one_line_per_ok():
+    host = ready_host(flow="stop_and_wait")
+    host.start_job(moves(5), 0.0)
+    for i in range(5):
+        assert len(sent_lines(host.data_to_send(0.0))) == 1
+        assert host.data_to_send(0.0) == b""
+        events = host.receive_data(b"ok\n", 0.0)
+    assert JobFinished(5) in events
+
+
+def test_advanced_ok_acks_by_line_number_so_lost_oks_do_not_leak():
+    host = ready_host(rx_buffer_bytes=128)
+    host.start_job(moves(100), 0.0)
+    first = sent_lines(host.data_to_send(0.0))
+    # The oks for all but the last line were lost; ADVANCED_OK names the last line read.
+    host.receive_data(b"ok N%d P15 B3\n" % first[-1], 0.1)
+    second = sent_lines(host.data_to_send(0.1))
+    assert second[0] == first[-1] + 1 and len(second) == len(first)
+
+
+def test_job_finishes_only_when_every_line_is_acknowledged():
+    host = ready_host()
+    host.start_job(["G28", "; comment", "", "G1 X1"], 0.0)
+    assert sent_lines(host.data_to_send(0.0)) == [2, 3]
+    assert host.receive_data(b"ok\n", 1.0) == []
+    assert host.receive_data(b"ok\n", 1.0) == [JobFinished(2)]
+
+
+# --- resends ---------------------------------------------------------------------------------
+
+def _printing(n_lines=30, **kw):
+    host = ready_host(**kw)
+    job = moves(n_lines)
+    host.start_job(job, 0.0)
+    return host, sent_lines(host.data_to_send(0.0))
+
+
+def test_resend_within_history_sends_the_same_bytes_again():
+    host, first = _printing()
+    before = {n: L.numbered(n, moves(30)[n - 2]) for n in first}
+    host.receive_data(b"Error:checksum mismatch, Last Line: 2\nResend: 3\nok\n", 0.1)
+    again = host.data_to_send(0.1)
+    assert sent_lines(again)[0] == 3
+    assert again.startswith(before[3])
+
+
+def test_duplicate_resend_requests_for_the_same_line_are_ignored():
+    host, first = _printing()
+    host.receive_data(b"Error:checksum mismatch, Last Line: 2\nResend: 3\nok\n", 0.1)
+    host.data_to_send(0.1)
+    echoes = b"".join(b"Error:Line Number is not Last Line Number+1, Last Line: 2\nResend: 3\nok\n"
+                      for n in first if n > 3)  # one echo per line sent after the rejected one
+    host.receive_data(echoes, 0.2)
+    assert host.stats.resend_requests_ignored == sum(1 for n in first if n > 3) > 0
+    nxt = sent_lines(host.data_to_send(0.2))
+    assert nxt and nxt[0] > 3 and 3 not in nxt  # moved on, did not rewind again
+
+
+def test_resend_for_a_line_not_yet_sent_is_ignored():
+    host, first = _printing()
+    host.receive_data(b"Resend: %d\nok\n" % (first[-1] + 5), 0.1)
+    assert host.stats.resend_requests_ignored == 1
+    assert sent_lines(host.data_to_send(0.1))[0] == first[-1] + 1
+
+
+def test_resend_outside_history_aborts_rather_than_send_a_wrong_line():
+    host = ready_host(rx_buffer_bytes=64, history_size=10)  # history becomes 4 * 64 lines
+    host.start_job(moves(2000), 0.0)
+    t = 0.0
+    while host.stats.lines_sent < 600:
+        host.data_to_send(t)
+        host.receive_data(b"ok\n", t)
+        t += 0.001
+    events = host.receive_data(b"Resend: 5\nok\n", t)
+    aborted = [e for e in events if isinstance(e, JobAborted)]
+    assert aborted and "older than the resend history" in aborted[0].reason
+    out = host.data_to_send(t)
+    assert out == b"M104 S0\nM140 S0\n"  # heaters off, no numbered line
+
+
+def test_repeated_rejections_of_one_line_are_capped():
+    host, _ = _printing(max_resends_per_line=3)
+    for i in range(4):
+        events = host.receive_data(b"Resend: 3\nok\n", 0.1 * i)
+        host.data_to_send(0.1 * i)
+        host._dup_budget = 0  # each request here is a fresh rejection, not an echo
+    assert any(isinstance(e, JobAborted) and "rejected 3 times" in e.reason for e in events)
+
+
+def test_resend_without_trailing_ok_still_counts_the_rejected_line():
+    host, first = _printing()
+    in_flight = len(host._in_flight)
+    host.receive_data(b"Error:checksum mismatch, Last Line: 2\nResend: 3\n", 0.1)
+    assert len(host._in_flight) == in_flight  # not yet known whether an ok follows
+    host.receive_data(b"Error:Line Number is not Last Line Number+1, Last Line: 2\nResend: 3\n", 0.1)
+    # No ok followed the first request, so it was counted then; the echo is counted at once.
+    assert len(host._in_flight) == in_flight - 2
+    host.receive_data(b"ok\n", 0.2)
+    assert len(host._in_flight) == in_flight - 3
+
+
+# --- timeouts ---------------------------------------------------------------------------------
+
+def test_ok_timeout_pokes_with_m105_and_gives_up_after_n():
+    host, _ = _printing(ok_timeout_s=1.0, max_timeouts=3)
+    assert host.poll(0.9) == []
+    events = host.poll(1.0)
+    assert events == [TimedOut(1, 1.0)]
+    assert b"M105" in host.data_to_send(1.0)
+    assert isinstance(host.poll(2.0)[0], TimedOut)
+    host.data_to_send(2.0)
+    events = host.poll(3.0)
+    assert any(isinstance(e, JobAborted) and "3 timeouts" in e.reason for e in events)
+    assert host.data_to_send(3.0) == b"M104 S0\nM140 S0\n"
+
+
+def test_long_commands_are_exempt_and_busy_keeps_the_link_alive():
+    host = ready_host(ok_timeout_s=1.0, long_command_timeout_s=100.0)
+    host.start_job(["M109 S200", "G1 X1"], 0.0)
+    host.data_to_send(0.0)
+    assert host.poll(50.0) == []  # heating: no ok for 50 s is fine
+    host.receive_data(b"echo:busy: processing\n", 99.0)
+    assert host.poll(150.0) == []  # busy pushed the deadline
+    assert isinstance(host.poll(199.0)[0], TimedOut)
+
+
+def test_busy_resets_the_ok_timer_for_ordinary_lines():
+    host, _ = _printing(ok_timeout_s=1.0)
+    for t in (0.8, 1.6, 2.4):
+        host.receive_data(b"echo:busy: processing\n", t)
+        assert host.poll(t + 0.5) == []
+
+
+def test_autoreported_temperatures_do_not_hide_lost_oks():
+    host, _ = _printing(ok_timeout_s=1.0)
+    host.receive_data(b"T:20.0 /0.0 B:20.0 /0.0 @:0 B@:0\n", 0.9)
+    assert isinstance(host.poll(1.0)[0], TimedOut)
+
+
+def test_wait_means_lost_oks():
+    host, first = _printing(n_lines=3)
+    events = host.receive_data(b"wait\n", 0.5)
+    assert JobFinished(3) in events
+
+
+# --- resets, halts, emergency stop ---------------------------------------------------------------
+
+def test_start_mid_job_is_a_firmware_reset():
+    host, _ = _printing()
+    events = host.receive_data(b"start\n", 0.5)
+    aborted = [e for e in events if isinstance(e, JobAborted)]
+    assert aborted and "restarted" in aborted[0].reason
+    out = host.data_to_send(0.5)
+    assert out == b"M104 S0\nM140 S0\n" + SYNC + SYNC
+    assert not host.job_active
+
+
+def test_halt_ends_the_job():
+    host, _ = _printing()
+    events = host.receive_data(b"Error:Printer halted. kill() called!\n", 0.5)
+    assert any(isinstance(e, JobAborted) and "halted" in e.reason for e in events)
+    assert host.state == "halted" and host.data_to_send(0.6) == b""
+
+
+def test_emergency_stop_is_out_of_band_numbered_then_heaters_off():
+    host, first = _printing()
+    data = host.emergency_stop()
+    n = first[-1] + 1
+    assert data == L.numbered(n, "M112") + b"M104 S0\nM140 S0\n"
+    assert host.state == "halted" and host.data_to_send(1.0) == b""
+
+
+# --- the same bytes, split anywhere ----------------------------------------------------------------
+
+# Reply groups; the host is asked for output after each group, as an I/O loop would be.
+GROUPS = [b"start\necho:Marlin\n", b"ok\nok\n", b"FIRMWARE_NAME:Marlin\nCap:AUTOREPORT_TEMP:1\nCap:EMERGENCY_PARSER:0\nok\n",
+          b"ok\nok\n", b"Error:checksum mismatch, Last Line: 3\nResend: 4\nok\n",
+          b"Error:Line Number is not Last Line Number+1, Last Line: 3\nResend: 4\nok\n",
+          b"ok T:20.0 /0.0 B:20.0 /0.0 @:0 B@:0\necho:busy: processing\nok N5 P15 B3\n",
+          b" T:199.0 /200.0 B:60.0 /60.0 @:0 B@:0ok\nwait\n", b"ok\nrs N9\nok\n", b"ok\nok\nok\nok\n"]
+SESSION = b"".join(GROUPS)
+BOUNDARIES = {sum(len(g) for g in GROUPS[:i + 1]) for i in range(len(GROUPS))}
+
+
+def _replay(cuts):
+    """Feed SESSION cut at ``cuts`` (plus the group boundaries); return everything observable."""
+    host = HostProtocol(LinkSettings(rx_buffer_bytes=64))
+    host.connect(0.0)
+    events, sent, started = [], [], False
+    points = sorted(set(cuts) | BOUNDARIES | {0})
+    for a, b in zip(points, points[1:]):
+        new = host.receive_data(SESSION[a:b], 1.0)
+        events += [e for e in new if not isinstance(e, FirmwareSaid)]
+        if not started and any(isinstance(e, Ready) for e in new):
+            host.start_job(moves(12), 1.0)
+            started = True
+        if b in BOUNDARIES:
+            sent.append(host.data_to_send(1.0))
+    return events, sent, host.stats, host.state, host.temperatures
+
+
+def test_session_covers_the_interesting_paths():
+    events, sent, stats, state, temps = _replay([])
+    assert stats.resend_requests == 3 and stats.resend_requests_ignored >= 1 and stats.resent >= 1
+    assert temps["T"] == (199.0, 200.0)
+    assert any(isinstance(e, Ready) for e in events)
+
+
+def test_same_bytes_split_at_every_offset_give_the_same_result():
+    whole = _replay([])
+    for i in range(len(SESSION) + 1):
+        assert _replay([i]) == whole, f"split at {i}"
+
+
+def test_same_bytes_one_at_a_time():
+    assert _replay(range(len(SESSION) + 1)) == _replay([])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, len(SESSION)), max_size=12))
+def test_same_bytes_split_at_any_set_of_offsets(cuts):
+    assert _replay(cuts) == _replay([])
+
+
+# --- against the simulated firmware, in virtual time ---------------------------------------------------
+
+@pytest.mark.parametrize("faults", [
+    {},
+    {"corrupt_rx": 1e-3, "corrupt_tx": 1e-3},
+    {"drop_ok": 0.01},
+    {"resend_ok": False, "corrupt_rx": 2e-3},
+    {"advanced_ok": True, "drop_ok": 0.02, "corrupt_rx": 1e-3},
+    {"corrupt_rx": 1e-4, "corrupt_tx": 1e-4, "corrupt_max_per_line": 0},
+    {"wait_after": 0.2, "drop_ok": 0.05},
+])
+def test_every_line_runs_exactly_once_in_order(faults):
+    job = moves(1500)
+    host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=11, **faults))
+    assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
+    assert executed_moves(fw) == job
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), rx=st.floats(0, 3e-3), tx=st.floats(0, 3e-3), drop=st.floats(0, 0.03),
+       resend_ok=st.booleans(), advanced=st.booleans())
+def test_exactly_once_under_random_faults(seed, rx, tx, drop, resend_ok, advanced):
+    job = moves(300, start=seed)
+    host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=seed, corrupt_rx=rx, corrupt_tx=tx,
+                                                     drop_ok=drop, resend_ok=resend_ok, advanced_ok=advanced))
+    assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
+    assert executed_moves(fw) == job
+
+
+def test_long_commands_with_busy_in_virtual_time():
+    job = ["M109 S200", "G28"] + moves(50) + ["G4 S3"] + moves(50, 50)
+    host, fw, events, t = simulate(job, MockSettings(speedup=10, busy_interval=1.0),
+                                   LinkSettings(ok_timeout_s=0.5))
+    assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
+    assert host.stats.timeouts == 0  # heating for 18 s and homing are not timeouts
+    assert [c for c in fw.executed if not c.startswith(("M105", "M115", "M110", "M155"))] == job
