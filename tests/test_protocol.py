@@ -26,8 +26,8 @@ def test_checksum_and_line_format():
 @pytest.mark.parametrize("text, expected", [
     ("ok", [L.Ok()]),
     ("ok N42 P15 B3", [L.Ok(42, 15, 3)]),
-    ("ok T:200.5 /210.0 B:60.0 /60.0 @:127 B@:0", [L.Ok(), L.Temperatures({"T": (200.5, 210.0), "B": (60.0, 60.0)})]),
-    ("T:200.5 /210.0 B:60.0 /60.0 @:127 B@:0ok", [L.Temperatures({"T": (200.5, 210.0), "B": (60.0, 60.0)}), L.Ok()]),
+    ("ok T:200.5 /210.0 B:60.0 /60.0 @:127 B@:0", [L.Ok(report=True), L.Temperatures({"T": (200.5, 210.0), "B": (60.0, 60.0)})]),
+    ("T:200.5 /210.0 B:60.0 /60.0 @:127 B@:0ok", [L.Temperatures({"T": (200.5, 210.0), "B": (60.0, 60.0)}), L.Ok(report=True)]),
     (" T:21.0 /0.0 B:20.5 /0.0 @:0 B@:0", [L.Temperatures({"T": (21.0, 0.0), "B": (20.5, 0.0)})]),
     ("Resend: 17", [L.Resend(17)]),
     ("Resend:17", [L.Resend(17)]),
@@ -130,14 +130,18 @@ def test_rx_byte_window_never_overfills_the_firmware_buffer():
     assert len(sent_lines(more)) >= 1
 
 
+TEMP_OK = b"ok T:20.0 /0.0 B:20.0 /0.0 @:0 B@:0\n"
+
+
 def test_stop_and_wait_sends_one_line_per_ok():
     host = ready_host(flow="stop_and_wait")
     host.start_job(moves(5), 0.0)
     for i in range(5):
         assert len(sent_lines(host.data_to_send(0.0))) == 1
         assert host.data_to_send(0.0) == b""
-        events = host.receive_data(b"ok\n", 0.0)
-    assert JobFinished(5) in events
+        host.receive_data(b"ok\n", 0.0)
+    assert host.data_to_send(0.0) == L.numbered(7, "M105")
+    assert JobFinished(5) in host.receive_data(TEMP_OK, 0.0)
 
 
 def test_advanced_ok_acks_by_line_number_so_lost_oks_do_not_leak():
@@ -150,12 +154,27 @@ def test_advanced_ok_acks_by_line_number_so_lost_oks_do_not_leak():
     assert second[0] == first[-1] + 1 and len(second) == len(first)
 
 
-def test_job_finishes_only_when_every_line_is_acknowledged():
+def test_job_finishes_only_when_the_last_line_is_proven_accepted():
     host = ready_host()
     host.start_job(["G28", "; comment", "", "G1 X1"], 0.0)
     assert sent_lines(host.data_to_send(0.0)) == [2, 3]
     assert host.receive_data(b"ok\n", 1.0) == []
-    assert host.receive_data(b"ok\n", 1.0) == [JobFinished(2)]
+    # A plain ok also follows a rejected line whose resend request may have been lost.
+    assert host.receive_data(b"ok\n", 1.0) == []
+    assert host.data_to_send(1.0) == L.numbered(4, "M105")
+    assert host.receive_data(TEMP_OK, 1.1) == [JobFinished(2), TemperatureReport({"T": (20.0, 0.0), "B": (20.0, 0.0)})]
+
+
+def test_lost_resend_request_at_the_end_of_a_job_is_recovered():
+    host = ready_host()
+    host.start_job(["G1 X1", "G1 X2"], 0.0)
+    assert sent_lines(host.data_to_send(0.0)) == [2, 3]
+    # Line 3 was corrupted; the firmware's "Resend: 3" was lost in noise, its ok arrived.
+    host.receive_data(b"ok\nok\n", 0.1)
+    assert host.data_to_send(0.1) == L.numbered(4, "M105")
+    events = host.receive_data(b"Error:Line Number is not Last Line Number+1, Last Line: 2\nResend: 3\nok\n", 0.2)
+    assert not any(isinstance(e, JobFinished) for e in events)
+    assert host.data_to_send(0.2).startswith(L.numbered(3, "G1 X2"))
 
 
 # --- resends ---------------------------------------------------------------------------------
@@ -271,8 +290,8 @@ def test_autoreported_temperatures_do_not_hide_lost_oks():
 
 def test_wait_means_lost_oks():
     host, first = _printing(n_lines=3)
-    events = host.receive_data(b"wait\n", 0.5)
-    assert JobFinished(3) in events
+    host.receive_data(b"wait\n", 0.5)
+    assert not host._in_flight and host.data_to_send(0.5) == L.numbered(first[-1] + 1, "M105")
 
 
 # --- resets, halts, emergency stop ---------------------------------------------------------------

@@ -45,6 +45,7 @@ class Ok:
     line: int | None = None  # ADVANCED_OK: last line number the firmware accepted
     planner_free: int | None = None
     buffer_free: int | None = None
+    report: bool = False  # "ok T:...": the answer of an executed M105, never of a rejected line
 
 
 @dataclass(frozen=True)
@@ -125,7 +126,7 @@ def _ok(rest: str) -> Ok:
     args = {k: int(v) for k, v in _OK_ARGS.findall(rest)}
     if "N" in args:
         return Ok(args.get("N"), args.get("P"), args.get("B"))
-    return Ok()
+    return Ok(report=_temperatures(rest) is not None)
 
 
 def parse_reply(line: str) -> list:
@@ -140,7 +141,7 @@ def parse_reply(line: str) -> list:
         return [_ok(rest)] + ([temps] if temps else [])
     if low.endswith("ok") and ("t:" in low or "b:" in low):  # an ok glued to a report's end
         temps = _temperatures(text[:-2])
-        return ([temps] if temps else []) + [Ok()]
+        return ([temps] if temps else []) + [Ok(report=temps is not None)]
     m = _RESEND.match(text)
     if m:
         return [Resend(int(m.group(1)))]

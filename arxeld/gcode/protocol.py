@@ -128,6 +128,9 @@ class HostProtocol:
         self._dup_line: int | None = None
         self._dup_budget = 0
         self._resend_counts: dict[int, int] = {}
+        self._confirmed = 0  # highest line number the firmware is known to have executed
+        self._last_job_n = 0
+        self._m105_sent: deque[int] = deque()  # numbers of M105 lines, in sending order
         self._expect_resend_ok = False
         self._popped_at_resend = False
         self._resend_followers = [0, 0]  # replies right after a resend request: [not ok, ok]
@@ -262,6 +265,10 @@ class HostProtocol:
                 self._pop_ack()
         else:
             self._pop_ack()
+        if ok.report and self._m105_sent:
+            # Only an executed M105 answers "ok T:"; lines are accepted and run in order,
+            # so the oldest unanswered M105 and everything before it have run.
+            self._confirmed = max(self._confirmed, self._m105_sent.popleft())
         if self.state == SYNCING:
             # The first ok answers the first M110; the second M110's ok (if the firmware
             # does not drop it as a duplicate) is counted like any other.
@@ -351,8 +358,13 @@ class HostProtocol:
         n, data, job, resend = item
         if resend:
             self._resend_from = n + 1 if n + 1 < self._next_n else None
+            if L.command_word(self._command_of(data)) == "M105":
+                self._m105_sent.append(n)
             return
+        if L.command_word(self._command_of(data)) == "M105":
+            self._m105_sent.append(n)
         if job:
+            self._last_job_n = n
             self._job_peek = None
             self._job_count += 1
             self.stats.job_lines_sent += 1
@@ -429,6 +441,8 @@ class HostProtocol:
         self._history.clear()
         self._job_lines.clear()
         self._resend_counts.clear()
+        self._m105_sent.clear()
+        self._confirmed = self._last_job_n = 0
         self._resend_from = None
         self._dup_line, self._dup_budget = None, 0
         self._next_n = 1
@@ -453,10 +467,17 @@ class HostProtocol:
             self._pop_ack()
 
     def _check_done(self) -> list:
-        if (self.state == PRINTING and self._job is None and self._job_peek is None and not self._in_flight
+        if not (self.state == PRINTING and self._job is None and self._job_peek is None and not self._in_flight
                 and self._resend_from is None):
+            return []
+        if self._confirmed >= self._last_job_n:
             self.state = READY
             return [JobFinished(self._job_count)]
+        # Every ok is in, but an ok also follows a rejected line whose resend request may
+        # have been lost, and ADVANCED_OK acks lines when read, not run: prove the last
+        # line ran with an M105 sent after it.
+        if "M105" not in self._host_queue:
+            self.send_command("M105")
         return []
 
     def _abort(self, reason: str, heaters_off: bool = True) -> list:

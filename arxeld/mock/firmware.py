@@ -222,16 +222,17 @@ class MockMarlin:
         cap = self.s.corrupt_max_per_line
         flipped = 0
         for i in range(len(chunk)):
+            end_of_line = chunk[i] == 0x0A  # lines as sent, not as corrupted
             if self.rng.random() < rate and (cap == 0 or noise_in_line < cap):
                 chunk[i] ^= self.rng.randrange(1, 256)
                 noise_in_line += 1
                 flipped += 1
-            if chunk[i] == 0x0A:
+            if end_of_line:
                 noise_in_line = 0
         return flipped, noise_in_line
 
     def _say(self, text: str) -> None:
-        data = bytearray(text.encode("ascii"))
+        data = bytearray(text.encode("latin-1"))
         if self.s.corrupt_tx:
             flipped, self._tx_line_noise = self._corrupt(data, self.s.corrupt_tx, self._tx_line_noise)
             self.corrupted_tx += flipped

@@ -22,6 +22,7 @@ class MockServer:
         self._log = open(log_path, "a", encoding="ascii", buffering=1) if log_path else None
         self._logged = 0
         self.master, slave = os.openpty()
+        os.set_blocking(self.master, False)  # select may say "readable" for a hang-up that is gone
         tty.setraw(slave)  # no echo, no newline translation: a byte pipe like a USB CDC port
         self.path = os.ttyname(slave)
         os.close(slave)  # with no slave open, the master reads EIO: that is how an open is seen
@@ -53,6 +54,8 @@ class MockServer:
                 if ready:
                     try:
                         data = os.read(self.master, 65536)
+                    except BlockingIOError:
+                        pass
                     except OSError:  # EIO: no process has the slave open
                         self._host_present = False
                         time.sleep(0.01)
