@@ -43,7 +43,8 @@ class JobResult:
     finished: bool
     reason: str | None
     lines: int
-    seconds: float
+    seconds: float  # streaming: from the first job line to the last ok
+    connect_seconds: float  # opening, 'start' and the M110 resync before that
     stats: LinkStats
 
 
@@ -88,6 +89,7 @@ class SerialLink:
         t0 = time.monotonic()
         proto.connect(t0)
         started = False
+        t_job = None
         outcome: tuple[bool, str | None] | None = None
         try:
             while outcome is None:
@@ -106,6 +108,7 @@ class SerialLink:
                 for event in proto.receive_data(data, now) + proto.poll(now):
                     if isinstance(event, Ready) and not started:
                         started = True
+                        t_job = now
                         proto.start_job(commands, now)
                     elif isinstance(event, JobFinished):
                         outcome = (True, None)
@@ -125,4 +128,6 @@ class SerialLink:
         except (serial.SerialException, OSError) as exc:
             proto.connection_lost(str(exc))
             outcome = (False, proto.abort_reason or f"serial port lost: {exc}")
-        return JobResult(outcome[0], outcome[1], proto.stats.job_lines_sent, time.monotonic() - t0, proto.stats)
+        t_end = time.monotonic()
+        t_job = t_job if t_job is not None else t_end
+        return JobResult(outcome[0], outcome[1], proto.stats.job_lines_sent, t_end - t_job, t_job - t0, proto.stats)

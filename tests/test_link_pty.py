@@ -160,3 +160,11 @@ def test_soak_12500_lines_exactly_once(faults):
     result, server = stream(f"baud=250000&speedup=1000&seed=7&{faults}", job, ok_timeout_s=0.5)
     assert result.finished, result.reason
     assert job_commands(server) == job
+
+
+def test_bundled_bringup_example_streams(tmp_path):
+    from conftest import EXAMPLES
+
+    result = run_cli("send", EXAMPLES / "gcode" / "bringup.gcode", "--port", "mock://?speedup=1000&baud=1000000")
+    assert result.returncode == 0, result.stderr
+    assert "1656 lines in" in result.stdout

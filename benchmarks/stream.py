@@ -1,0 +1,113 @@
+"""Streaming throughput: arxeld's windowed link against Printrun's printcore (stop-and-wait).
+
+Both stream the same 20,000 short G1 lines through a real pseudo-terminal to the
+simulated Marlin (`arxeld-mock --pty`, its own process), paced at 250000 baud with Marlin's
+128-byte RX buffer and BUFSIZE 4. Runs alternate between the two hosts; medians are
+printed with their ratio and arxeld's share of the wire ceiling (line bytes x 10 / baud).
+The mock's log checks that every line ran exactly once, in order, for both.
+
+    pip install --no-deps printrun     # printcore only needs pyserial
+    python benchmarks/stream.py [--lines 20000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from arxeld.gcode.lines import numbered
+from arxeld.gcode.protocol import LinkSettings
+from arxeld.serial_link import SerialLink, open_port
+
+BAUD = 250000
+MOCK = f"baud={BAUD}&rx_buffer=128&bufsize=4&speedup=1000"
+HOST_COMMANDS = ("M105", "M110", "M115", "M155")
+
+
+def job(n: int) -> list[str]:
+    return [f"G1 X{(i * 37) % 100}.{i % 10} Y{(i * 11) % 100}.{i % 7} F6000" for i in range(n)]
+
+
+class Mock:
+    """arxeld-mock --pty in its own process, logging what it executes."""
+
+    def __enter__(self):
+        self.log = Path(tempfile.mkstemp(suffix=".log")[1])
+        self.proc = subprocess.Popen([sys.executable, "-m", "arxeld.mock.cli", "--pty", "--log", str(self.log), MOCK],
+                                     stdout=subprocess.PIPE, text=True)
+        self.tty = self.proc.stdout.readline().strip()
+        return self
+
+    def executed(self) -> list[str]:
+        return [c for c in self.log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
+
+    def __exit__(self, *exc):
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
+        self.log.unlink()
+
+
+def run_arxeld(lines: list[str]) -> tuple[float, list[str]]:
+    with Mock() as mock:
+        port = open_port(mock.tty, BAUD)
+        result = SerialLink(port, LinkSettings(rx_buffer_bytes=128)).run_job(lines)
+        port.close()
+        assert result.finished, result.reason
+        time.sleep(0.3)
+        return result.seconds, mock.executed()
+
+
+def run_printcore(lines: list[str]) -> tuple[float, list[str]]:
+    from printrun import gcoder
+    from printrun.printcore import printcore
+
+    with Mock() as mock:
+        core = printcore(mock.tty, BAUD)
+        deadline = time.monotonic() + 30
+        while not core.online and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert core.online, "printcore did not come online"
+        gcode = gcoder.LightGCode(lines)
+        t0 = time.monotonic()
+        core.startprint(gcode)
+        while core.printing:
+            time.sleep(0.005)
+        seconds = time.monotonic() - t0
+        time.sleep(0.3)
+        core.disconnect()
+        return seconds, mock.executed()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--lines", type=int, default=20000)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    lines = job(args.lines)
+    mean_bytes = sum(len(numbered(i + 2, c)) for i, c in enumerate(lines)) / len(lines)
+    ceiling = BAUD / (10 * mean_bytes)
+    print(f"{args.lines} G1 lines, {mean_bytes:.1f} bytes each numbered; wire ceiling at {BAUD} baud: "
+          f"{ceiling:.0f} lines/s")
+    times: dict[str, list[float]] = {"arxeld": [], "printcore": []}
+    for r in range(args.repeats):
+        for name, fn in (("arxeld", run_arxeld), ("printcore", run_printcore)):
+            seconds, executed = fn(lines)
+            ok = executed == lines
+            times[name].append(seconds)
+            print(f"  run {r + 1} {name:9s}: {seconds:7.2f} s  {args.lines / seconds:6.0f} lines/s  "
+                  f"exactly once in order: {ok}", flush=True)
+            if not ok:
+                raise SystemExit(f"{name} did not deliver every line exactly once")
+    med = {k: args.lines / statistics.median(v) for k, v in times.items()}
+    print(f"median arxeld   : {med['arxeld']:.0f} lines/s ({med['arxeld'] / ceiling:.1%} of the wire ceiling)")
+    print(f"median printcore: {med['printcore']:.0f} lines/s ({med['printcore'] / ceiling:.1%} of the wire ceiling)")
+    print(f"ratio arxeld / printcore: {med['arxeld'] / med['printcore']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
