@@ -26,6 +26,9 @@ test: install-test
 test-slow: install-test
 	$(BIN)/python -m pytest -m slow
 
+# Peers are installed only for the benchmarks; printcore needs nothing but pyserial.
 bench: $(BIN)/python
 	$(BIN)/pip install -q -e '.[bench]'
+	$(BIN)/pip install -q --no-deps printrun
 	$(BIN)/python benchmarks/discretise.py
+	$(BIN)/python benchmarks/stream.py

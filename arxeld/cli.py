@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from . import gridjson
-from .errors import ArxelError
+from .errors import ArxelError, RunFailed
 from .job import load_job
 from .pluginmanager import describe, make_plugin_manager
 from .profile import builtin_names, builtin_path, load_profile
@@ -103,9 +103,12 @@ def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
     s = result.stats
     out.print(f"{result.lines} lines in {result.seconds:.2f} s ({result.lines / max(result.seconds, 1e-9):.0f} lines/s), "
               f"{s.resent} resent, {s.resend_requests} resend requests, {s.timeouts} timeouts", highlight=False)
+    if link.cancelled:
+        err.print("cancelled: no further lines were sent and the heaters were commanded off", highlight=False)
+        raise typer.Exit(130)
     if not result.finished:
-        raise ArxelError(port, None, f"job aborted: {result.reason}", "see the messages above; the heaters were "
-                         "commanded off where the port still worked")
+        raise RunFailed(port, None, f"job aborted: {result.reason}", "see the messages above; the heaters were "
+                        "commanded off where the port still worked")
 
 
 @profiles_app.command("list")

@@ -32,6 +32,12 @@ class ArxelError(Exception):
         return f"{head} (fix: {self.fix})" if self.fix else head
 
 
+class RunFailed(ArxelError):
+    """The input was fine but the run did not complete (a printer fault, a lost port)."""
+
+    exit_code = 1
+
+
 class ConfigError(ArxelError):
     """Several problems found in one file; each keeps its own line."""
 

@@ -71,6 +71,10 @@ class SerialLink:
         """Ask the loop to stop the job (thread-safe): no more job lines, heaters off."""
         self._cancel = reason
 
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel is not None
+
     def emergency_stop(self) -> None:
         """M112 now, ahead of everything queued, from any thread."""
         self.write(self.protocol.emergency_stop())

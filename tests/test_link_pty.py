@@ -168,3 +168,11 @@ def test_bundled_bringup_example_streams(tmp_path):
     result = run_cli("send", EXAMPLES / "gcode" / "bringup.gcode", "--port", "mock://?speedup=1000&baud=1000000")
     assert result.returncode == 0, result.stderr
     assert "1656 lines in" in result.stdout
+
+
+def test_send_cli_aborted_job_is_one_line_and_exit_1(tmp_path):
+    g = tmp_path / "a.gcode"
+    g.write_text("".join(f"G1 X{i % 9} F3000\n" for i in range(400)))
+    result = run_cli("send", g, "--port", "mock://?speedup=1000&baud=1000000&reset_at=100")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert "job aborted: the firmware restarted mid-job" in result.stderr.splitlines()[-1]
