@@ -56,16 +56,15 @@ class SerialLink:
         self.port = port
         self.protocol = HostProtocol(settings or LinkSettings())
         self.log = log or (lambda text: None)
-        self._write_lock = threading.Lock()
+        self._lock = threading.Lock()  # the protocol and the port, shared with emergency_stop
         self._cancel: str | None = None
 
-    def write(self, data: bytes) -> None:
+    def _write(self, data: bytes) -> None:
         """Write all of ``data``; pyserial may take it in parts."""
-        with self._write_lock:
-            view = memoryview(data)
-            while view:
-                n = self.port.write(view)
-                view = view[n if n is not None else len(view):]
+        view = memoryview(data)
+        while view:
+            n = self.port.write(view)
+            view = view[n if n is not None else len(view):]
 
     def cancel(self, reason: str = "cancelled by the user") -> None:
         """Ask the loop to stop the job (thread-safe): no more job lines, heaters off."""
@@ -77,7 +76,8 @@ class SerialLink:
 
     def emergency_stop(self) -> None:
         """M112 now, ahead of everything queued, from any thread."""
-        self.write(self.protocol.emergency_stop())
+        with self._lock:
+            self._write(self.protocol.emergency_stop())
 
     def _wait_readable(self, timeout: float) -> None:
         try:
@@ -98,22 +98,26 @@ class SerialLink:
         try:
             while outcome is None:
                 now = time.monotonic()
-                if self._cancel is not None:
-                    proto.cancel(self._cancel)
-                    outcome = (False, self._cancel)
-                out = proto.data_to_send(now)
-                if out:
-                    self.write(out)
-                deadline = proto.next_deadline()
+                with self._lock:
+                    if self._cancel is not None:
+                        proto.cancel(self._cancel)
+                        outcome = (False, self._cancel)
+                    out = proto.data_to_send(now)
+                    if out:
+                        self._write(out)
+                    deadline = proto.next_deadline()
                 self._wait_readable(0.05 if deadline is None else min(max(deadline - now, 0.0), 0.05))
                 waiting = self.port.in_waiting
                 data = self.port.read(waiting) if waiting else b""
                 now = time.monotonic()
-                for event in proto.receive_data(data, now) + proto.poll(now):
+                with self._lock:
+                    events = proto.receive_data(data, now) + proto.poll(now)
+                for event in events:
                     if isinstance(event, Ready) and not started:
                         started = True
                         t_job = now
-                        proto.start_job(commands, now)
+                        with self._lock:
+                            proto.start_job(commands, now)
                     elif isinstance(event, JobFinished):
                         outcome = (True, None)
                     elif isinstance(event, JobAborted):
@@ -126,9 +130,10 @@ class SerialLink:
                     outcome = (False, proto.abort_reason or f"link {proto.state}")
                 if on_progress is not None:
                     on_progress(proto.stats)
-            out = proto.data_to_send(time.monotonic())  # heaters off after an abort
-            if out:
-                self.write(out)
+            with self._lock:
+                out = proto.data_to_send(time.monotonic())  # heaters off after an abort
+                if out:
+                    self._write(out)
         except (serial.SerialException, OSError) as exc:
             proto.connection_lost(str(exc))
             outcome = (False, proto.abort_reason or f"serial port lost: {exc}")

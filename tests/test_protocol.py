@@ -303,7 +303,7 @@ def test_start_mid_job_is_a_firmware_reset():
     assert aborted and "restarted" in aborted[0].reason
     out = host.data_to_send(0.5)
     assert out == b"M104 S0\nM140 S0\n" + SYNC + SYNC
-    assert not host.job_active
+    assert host.state != "printing"
 
 
 def test_halt_ends_the_job():

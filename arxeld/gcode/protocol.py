@@ -94,7 +94,6 @@ class LinkStats:
 class _InFlight:
     n: int
     size: int
-    job: bool
     long: bool
 
 
@@ -116,8 +115,7 @@ class HostProtocol:
         self._rx = bytearray()
         self._out = bytearray()  # raw bytes that bypass flow control (resync, M112, heaters off)
         self._next_n = 1
-        self._history: dict[int, bytes] = {}
-        self._job_lines: set[int] = set()
+        self._history: dict[int, tuple[str, bytes]] = {}  # n -> (command, numbered line)
         self._in_flight: deque[_InFlight] = deque()
         self._host_queue: deque[str] = deque()
         self._job: Iterator[str] | None = None
@@ -172,20 +170,16 @@ class HostProtocol:
 
     def emergency_stop(self) -> bytes:
         """M112 out of band, numbered, then heaters off; the link is halted afterwards."""
-        data = L.numbered(self._take_number(), "M112") + b"M104 S0\nM140 S0\n"
+        data = L.numbered(self._next_n, "M112") + b"M104 S0\nM140 S0\n"
         self._abort("emergency stop (M112)", heaters_off=False)
         self.state = HALTED
         return data
 
     def connection_lost(self, why: str) -> list:
         """The port went away: the job ends, and nothing can be commanded."""
-        events = self._abort(f"serial port lost: {why}", heaters_off=False) if self.state == PRINTING else []
+        events = self._abort(f"serial port lost: {why}", heaters_off=False)
         self.state = CLOSED
         return events
-
-    @property
-    def job_active(self) -> bool:
-        return self.state == PRINTING
 
     # -- bytes in ------------------------------------------------------------------------
 
@@ -226,7 +220,7 @@ class HostProtocol:
             case L.LineError(text=text):
                 events.append(FirmwareSaid(text))
             case L.Busy():
-                pass  # alive; receive_data already reset the reply timer
+                pass  # a long command runs; the reply timer was reset above
             case L.Wait():
                 # The firmware is idle with nothing queued: any line still counted in
                 # flight lost its ok on the way back.
@@ -321,14 +315,14 @@ class HostProtocol:
             item = self._next_line()
             if item is None:
                 break
-            n, data, job, resend = item
+            n, command, data, job, resend = item
             if not self._window_allows(len(data)):
                 break
             self._commit(item)
             chunks.append(data)
-            self._in_flight.append(_InFlight(n, len(data), job, L.is_long(self._command_of(data))))
-            if self._in_flight[-1].long:
-                self._long_in_flight += 1
+            long = L.is_long(command)
+            self._in_flight.append(_InFlight(n, len(data), long))
+            self._long_in_flight += long
             self._sent_upto = max(self._sent_upto, n)
             self.stats.bytes_sent += len(data)
             if resend:
@@ -338,44 +332,40 @@ class HostProtocol:
         return b"".join(chunks)
 
     def _next_line(self):
-        """What would be sent next: (n, bytes, is_job, is_resend), without committing it."""
+        """What would be sent next, (n, command, bytes, is_job, is_resend), without committing it."""
         if self._resend_from is not None:
             n = self._resend_from
-            return n, self._history[n], n in self._job_lines, True
+            return (n, *self._history[n], False, True)
         if self._host_queue:
             cmd = self._host_queue[0]
-            return self._next_n, L.numbered(self._next_n, cmd), False, False
+            return self._next_n, cmd, L.numbered(self._next_n, cmd), False, False
         if self.state == PRINTING and self._job is not None:
             if self._job_peek is None:
                 self._job_peek = next(self._job, None)
                 if self._job_peek is None:
                     self._job = None
                     return None
-            return self._next_n, L.numbered(self._next_n, self._job_peek), True, False
+            return self._next_n, self._job_peek, L.numbered(self._next_n, self._job_peek), True, False
         return None
 
     def _commit(self, item) -> None:
-        n, data, job, resend = item
+        n, command, data, job, resend = item
+        if L.command_word(command) == "M105":
+            self._m105_sent.append(n)
         if resend:
             self._resend_from = n + 1 if n + 1 < self._next_n else None
-            if L.command_word(self._command_of(data)) == "M105":
-                self._m105_sent.append(n)
             return
-        if L.command_word(self._command_of(data)) == "M105":
-            self._m105_sent.append(n)
         if job:
             self._last_job_n = n
             self._job_peek = None
             self._job_count += 1
             self.stats.job_lines_sent += 1
-            self._job_lines.add(n)
         else:
             self._host_queue.popleft()
-        self._history[n] = data
+        self._history[n] = (command, data)
         old = n - self.settings.history_size
         if old in self._history:
             del self._history[old]
-            self._job_lines.discard(old)
             self._resend_counts.pop(old, None)
         self._next_n = n + 1
         self.stats.lines_sent += 1
@@ -429,7 +419,7 @@ class HostProtocol:
             events += self._check_done()
         if self.state in (READY, PRINTING) and not self._autoreport and now - self._t_temp >= self.settings.temperature_interval_s:
             self._t_temp = now
-            if not any(c == "M105" for c in self._host_queue):
+            if "M105" not in self._host_queue:
                 self.send_command("M105")
         return events
 
@@ -439,7 +429,6 @@ class HostProtocol:
         """``N0 M110 N0`` twice: line numbers restart at 1 after it."""
         self._clear_in_flight()
         self._history.clear()
-        self._job_lines.clear()
         self._resend_counts.clear()
         self._m105_sent.clear()
         self._confirmed = self._last_job_n = 0
@@ -450,7 +439,7 @@ class HostProtocol:
         self._host_queue.clear()
         sync = L.numbered(0, "M110 N0")
         self._out += sync + sync
-        self._in_flight.extend([_InFlight(0, len(sync), False, False)] * 2)
+        self._in_flight.extend([_InFlight(0, len(sync), False)] * 2)
         self.stats.bytes_sent += 2 * len(sync)
         self.state = SYNCING
         self._t_rx = now
@@ -463,8 +452,8 @@ class HostProtocol:
             self._long_in_flight -= 1
 
     def _clear_in_flight(self) -> None:
-        while self._in_flight:
-            self._pop_ack()
+        self._in_flight.clear()
+        self._long_in_flight = 0
 
     def _check_done(self) -> list:
         if not (self.state == PRINTING and self._job is None and self._job_peek is None and not self._in_flight
@@ -490,13 +479,3 @@ class HostProtocol:
         if heaters_off:
             self._out += b"M104 S0\nM140 S0\n"  # unnumbered: accepted whatever the line count
         return [JobAborted(reason)]
-
-    def _take_number(self) -> int:
-        n = self._next_n
-        self._next_n += 1
-        return n
-
-    @staticmethod
-    def _command_of(data: bytes) -> str:
-        text = data.decode("ascii", "replace")
-        return text.split(" ", 1)[1].rsplit("*", 1)[0] if " " in text else ""

@@ -21,9 +21,13 @@ def serve(settings: str = typer.Argument("", help="mock settings as a query stri
     try:
         parsed = MockSettings.from_query(settings)
     except ValueError as exc:
-        typer.echo(f"error: settings: {exc} (fix: see `arxeld-mock --help` and DESIGN.md 'Mock printer')", err=True)
+        typer.echo(f"error: settings: {exc} (fix: give key=value pairs such as 'baud=250000&speedup=10')", err=True)
         raise typer.Exit(2)
-    server = MockServer(parsed, log_path=log)
+    try:
+        server = MockServer(parsed, log_path=log)
+    except OSError as exc:
+        typer.echo(f"error: --log: cannot open {log}: {exc.strerror} (fix: name a writable file)", err=True)
+        raise typer.Exit(2)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     print(server.path, flush=True)
     try:

@@ -53,8 +53,11 @@ class MockSettings:
             if key not in types:
                 raise ValueError(f"unknown mock setting '{key}'; known: {', '.join(sorted(types))}")
             kind = types[key]
-            values[key] = (raw.lower() in ("1", "true", "yes", "on")) if kind in (bool, "bool") else (
-                int(float(raw)) if kind in (int, "int") else float(raw))
+            try:
+                values[key] = (raw.lower() in ("1", "true", "yes", "on")) if kind == "bool" else (
+                    int(float(raw)) if kind == "int" else float(raw))
+            except ValueError:
+                raise ValueError(f"mock setting '{key}': '{raw}' is not a number") from None
         return cls(**values)
 
 
