@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 import yaml
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from . import gridjson
@@ -36,10 +36,11 @@ def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
     job = load_job(job_file)
     out_dir = out_dir or job.dir / "out"
     pm = make_plugin_manager(entry_points=not no_entry_points)
-    with Progress(TextColumn("{task.description:<12}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+    with Progress(TextColumn("{task.description:<12}"), BarColumn(), TaskProgressColumn(),
                   TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as bar:
-        task = bar.add_task("plan", total=6)
-        report = run(job, pm, out_dir, progress=lambda stage, i, n: bar.update(task, completed=i, description=stage))
+        task = bar.add_task("plan", total=None)
+        report = run(job, pm, out_dir,
+                     progress=lambda step, done, steps: bar.update(task, completed=done, total=steps, description=step))
     for w in report.get("warnings", []):
         err.print(f"[yellow]warning:[/] {w}", highlight=False)
     a = report.get("arxels", {})

@@ -46,9 +46,10 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
     grammars = collect_grammars(pm)
     stages: dict[str, dict] = {}
     grid = None
+    steps = len(STAGES) + 1  # the stages, then writing grid.json
     for i, stage in enumerate(STAGES):
         if progress:
-            progress(stage, i, len(STAGES))
+            progress(stage, i, steps)
         caller = stage_caller(pm, stage, getattr(job.job.stages, stage), job.path)
         if caller is None:
             stages[stage] = {"skipped": f"no plugin implements arxel_{stage}"}
@@ -63,11 +64,10 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
         grid = result
         impl = caller.get_hookimpls()[-1]
         stages[stage] = {"seconds": round(time.perf_counter() - t0, 6), "plugin": impl.plugin_name}
-    if progress:
-        progress("write", len(STAGES), len(STAGES))
     report = build_report(job, grid, stages)
     if job.job.output.grid_json and grid is not None and grid.leaves is not None:
-        write_grid_json(grid, out_dir / "grid.json")
+        on_chunk = (lambda done, total: progress("grid.json", len(STAGES) + done / total, steps)) if progress else None
+        write_grid_json(grid, out_dir / "grid.json", progress=on_chunk)
     if job.job.output.report_json:
         _write_json(out_dir / "report.json", report)
     return report
