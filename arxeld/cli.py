@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import time
 from pathlib import Path
 
 import typer
@@ -110,6 +111,49 @@ def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
     if not result.finished:
         raise RunFailed(port, None, f"job aborted: {result.reason}", "see the messages above; the heaters were "
                         "commanded off where the port still worked")
+
+
+def _socket_option() -> Path:
+    return typer.Option(None, "--socket", help="the daemon's API socket [default: $ARXELD_SOCKET or the runtime dir]")
+
+
+@app.command()
+def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
+           wait: bool = typer.Option(False, "--wait", help="wait until the job ends and print its state"),
+           socket: Path = _socket_option()) -> None:
+    """Send a job to the arxeld daemon."""
+    from . import client, paths
+
+    sock = socket or paths.socket_path()
+    job = client.call(sock, "POST", "/jobs", client.upload_for(file))
+    out.print(f"job {job['id']} {job['state']}: {job['name']}", highlight=False)
+    while wait and job["state"] not in ("done", "failed", "cancelled", "interrupted"):
+        time.sleep(0.5)
+        job = client.call(sock, "GET", f"/jobs/{job['id']}")
+    if wait:
+        out.print(f"job {job['id']} {job['state']}" + (f": {job['reason']}" if job.get("reason") else ""), highlight=False)
+        if job["state"] != "done":
+            raise typer.Exit(1)
+
+
+@app.command()
+def jobs(socket: Path = _socket_option()) -> None:
+    """List the daemon's jobs."""
+    from . import client, paths
+
+    table = Table("id", "state", "name", "reason")
+    for job in client.call(socket or paths.socket_path(), "GET", "/jobs"):
+        table.add_row(str(job["id"]), job["state"], job["name"], job.get("reason") or "")
+    out.print(table)
+
+
+@app.command()
+def cancel(job_id: int, socket: Path = _socket_option()) -> None:
+    """Cancel a job: a running print stops and its heaters are turned off."""
+    from . import client, paths
+
+    job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/cancel", {})
+    out.print(f"job {job['id']} {job['state']}", highlight=False)
 
 
 @profiles_app.command("list")

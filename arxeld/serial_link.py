@@ -134,6 +134,7 @@ class SerialLink:
                 out = proto.data_to_send(time.monotonic())  # heaters off after an abort
                 if out:
                     self._write(out)
+                    self.port.flush()  # drain: a close right after must not drop these bytes
         except (serial.SerialException, OSError) as exc:
             proto.connection_lost(str(exc))
             outcome = (False, proto.abort_reason or f"serial port lost: {exc}")

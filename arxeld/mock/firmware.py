@@ -63,6 +63,8 @@ class MockSettings:
 
 _WORD = re.compile(r"([A-Z])\s*(-?\d*\.?\d+)")
 LONG_WAITS_FOR_PLANNER = {"G4", "G28", "M400", "M109", "M190"}
+_KNOWN = {"M104", "M140", "M105", "M155", "M115", "M112", "G90", "G91", "G92", "M110", "M108", "M410", "M82", "M83",
+          "M84", "M106", "M107", "G21", "M117", "T0"}
 
 
 class MockMarlin:
@@ -220,12 +222,18 @@ class MockMarlin:
     def _corrupt(self, chunk: bytearray, rate: float, noise_in_line: int) -> tuple[int, int]:
         """Flip bytes at ``rate``, at most ``corrupt_max_per_line`` per line.
 
+        With a cap, newlines are spared: a corrupted newline merges two lines, and the
+        XOR checksum of the merged line matches one time in 255 (Marlin checks up to the
+        last ``*``), so it is not a single-byte error the protocol can always catch.
         Returns (flipped, noise count in the line still open at the end of the chunk).
         """
         cap = self.s.corrupt_max_per_line
         flipped = 0
         for i in range(len(chunk)):
             end_of_line = chunk[i] == 0x0A  # lines as sent, not as corrupted
+            if end_of_line and cap:
+                noise_in_line = 0
+                continue
             if self.rng.random() < rate and (cap == 0 or noise_in_line < cap):
                 chunk[i] ^= self.rng.randrange(1, 256)
                 noise_in_line += 1
@@ -378,6 +386,9 @@ class MockMarlin:
         self.planner.append(self.planner_clock)
 
     def _immediate(self, word: str, args: dict, command: str) -> None:
+        if word not in _KNOWN:
+            self._say(f'echo:Unknown command: "{command}"\n')  # not executed, so not recorded
+            return
         self.executed.append(command)
         if word in ("M104", "M140"):
             self.temps["T" if word == "M104" else "B"][1] = args.get("S", 0.0)
@@ -400,8 +411,6 @@ class MockMarlin:
             for i, axis in enumerate("XYZE"):
                 if axis in args:
                     self.pos[i] = args[axis]
-        elif word not in ("M110", "M108", "M410", "M82", "M83", "M84", "M106", "M107", "G21", "M117", "T0"):
-            self._say(f'echo:Unknown command: "{command}"\n')
 
     def _halt(self) -> None:
         self.halted = True

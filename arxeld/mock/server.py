@@ -51,19 +51,18 @@ class MockServer:
                 ready, _, _ = select.select([self.master], [], [], timeout)
                 now = time.monotonic()
                 data = b""
+                present = True
                 if ready:
                     try:
                         data = os.read(self.master, 65536)
                     except BlockingIOError:
                         pass
                     except OSError:  # EIO: no process has the slave open
-                        self._host_present = False
-                        time.sleep(0.01)
-                        continue
+                        present = False
                 with self.lock:
-                    if not self._host_present:
-                        self._host_present = True
+                    if present and not self._host_present:
                         fw.host_opened(now)
+                    self._host_present = present
                     fw.receive(data, now)
                     fw.step(now)
                     out = fw.take_output()
@@ -71,10 +70,12 @@ class MockServer:
                     if self._log is not None and len(fw.executed) > self._logged:
                         self._log.write("".join(c + "\n" for c in fw.executed[self._logged:]))
                         self._logged = len(fw.executed)
-                if out:
+                if out and present:  # with nobody on the port, what the firmware says is lost
                     self._write(out)
                 if gone:
                     break
+                if not present:
+                    time.sleep(0.01)  # the master polls readable while no slave is open
         finally:
             self.close()
 

@@ -1,0 +1,287 @@
+"""``arxeld``: the host daemon next to the printer.
+
+It keeps jobs in SQLite (``store.py``), serves a local JSON API over HTTP on a Unix socket
+in the runtime directory, plans jobs in a worker process at lower priority so that the
+serial loop never stalls, and prints G-code through the serial link. Clients upload the
+job and every file it names; the daemon never opens a client-side path.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import multiprocessing
+import os
+import re
+import signal
+import socketserver
+import threading
+from http.server import BaseHTTPRequestHandler
+from pathlib import Path
+
+import typer
+
+from . import paths
+from .errors import ArxelError
+from .gcode.lines import clean
+from .gcode.protocol import LinkSettings
+from .job import load_job
+from .profile import load_profile
+from .sdnotify import Notifier
+from .serial_link import SerialLink, open_port
+from .store import JobStore
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,120}$")
+MAX_UPLOAD = 512 * 1024 * 1024
+
+
+def _plan_worker(job_file: str, out_dir: str) -> None:
+    """Child process: plan at low priority; a one-line error goes to error.txt."""
+    from .pipeline import run
+    from .pluginmanager import make_plugin_manager
+
+    os.nice(10)
+    try:
+        run(load_job(job_file), make_plugin_manager(), Path(out_dir))
+    except ArxelError as exc:
+        Path(out_dir, "error.txt").write_text(str(exc) + "\n")
+        raise SystemExit(2)
+
+
+class Daemon:
+    def __init__(self, state_dir: Path, runtime_dir: Path, printer: str | None, profile: str):
+        self.state_dir = state_dir
+        self.jobs_dir = state_dir / "jobs"
+        self.jobs_dir.mkdir(parents=True, exist_ok=True)
+        runtime_dir.mkdir(parents=True, exist_ok=True)
+        os.chmod(runtime_dir, 0o750)  # access to the API is by group membership
+        self.socket = runtime_dir / "arxeld.sock"
+        self.store = JobStore(state_dir / "arxeld.sqlite3")
+        self.printer = printer
+        self.profile = load_profile(profile, base_dir=Path.cwd(), key="--profile")
+        self.notify = Notifier()
+        self._stop = threading.Event()
+        self._planning: tuple[int, multiprocessing.Process] | None = None
+        self._printing: tuple[int, SerialLink] | None = None
+        self._lock = threading.Lock()
+
+    # -- jobs ------------------------------------------------------------------------------
+
+    def job_dir(self, job_id: int) -> Path:
+        return self.jobs_dir / str(job_id)
+
+    def submit(self, body: dict) -> dict:
+        """Store an upload as a new queued job; raise ArxelError for anything malformed."""
+        name = str(body.get("name") or "job")
+        if "gcode" in body:
+            job_id = self.store.create(name, "gcode")
+            d = self.job_dir(job_id)
+            d.mkdir(parents=True)
+            (d / "print.gcode").write_text(str(body["gcode"]), encoding="ascii", errors="replace")
+            self.store.set_state(job_id, "ready")
+            return self.store.get(job_id)
+        if "job" not in body:
+            raise ArxelError(name, None, "upload has neither 'job' nor 'gcode'", "use arxelctl submit")
+        files = body.get("files") or {}
+        for fname in files:
+            if not _SAFE_NAME.match(fname):
+                raise ArxelError(name, f"files.{fname}", "not a plain file name", "use arxelctl submit, which renames uploads")
+        job_id = self.store.create(name, "plan")
+        inp = self.job_dir(job_id) / "input"
+        inp.mkdir(parents=True)
+        for fname, data in files.items():
+            (inp / fname).write_bytes(base64.b64decode(data))
+        (inp / "job.yaml").write_text(str(body["job"]), encoding="utf-8")
+        try:
+            load_job(inp / "job.yaml")
+        except ArxelError as exc:
+            self.store.set_state(job_id, "failed", str(exc).replace(str(inp) + "/", ""))
+            raise ArxelError(name, exc.key, exc.problem, exc.fix) from None
+        return self.store.get(job_id)
+
+    def cancel(self, job_id: int) -> dict:
+        job = self.store.get(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        with self._lock:
+            if self._printing and self._printing[0] == job_id:
+                self._printing[1].cancel("cancelled through the API")
+            elif self._planning and self._planning[0] == job_id:
+                self._planning[1].terminate()
+        self.store.set_state(job_id, "cancelled", "cancelled through the API", only_from=("queued", "planning", "ready", "printing"))
+        return self.store.get(job_id)
+
+    def describe(self, job: dict) -> dict:
+        d = self.job_dir(job["id"])
+        out = dict(job, artifacts=sorted(p.name for p in (d / "out").iterdir()) if (d / "out").is_dir() else [])
+        report = d / "out" / "report.json"
+        if report.is_file():
+            out["report"] = json.loads(report.read_text())
+        return out
+
+    # -- the scheduler -----------------------------------------------------------------------
+
+    def _schedule(self) -> None:
+        with self._lock:
+            if self._planning is not None:
+                job_id, proc = self._planning
+                if proc.exitcode is not None:
+                    self._planning = None
+                    self._planned(job_id, proc.exitcode)
+            if self._planning is None:
+                job = self.store.next_in("queued")
+                if job is not None and self.store.set_state(job["id"], "planning", only_from=("queued",)):
+                    d = self.job_dir(job["id"])
+                    ctx = multiprocessing.get_context("spawn")
+                    proc = ctx.Process(target=_plan_worker, args=(str(d / "input" / "job.yaml"), str(d / "out")),
+                                       daemon=True)
+                    proc.start()
+                    self._planning = (job["id"], proc)
+            if self._printing is None and self.printer:
+                job = self.store.next_in("ready")
+                if job is not None and self.store.set_state(job["id"], "printing", only_from=("ready",)):
+                    try:
+                        port = open_port(self.printer, self.profile.firmware.baud)
+                    except ArxelError as exc:
+                        self.store.set_state(job["id"], "failed", str(exc), only_from=("printing",))
+                        return
+                    link = SerialLink(port, LinkSettings(rx_buffer_bytes=self.profile.firmware.rx_buffer_bytes))
+                    self._printing = (job["id"], link)
+                    threading.Thread(target=self._print, args=(job["id"], link), daemon=True).start()
+
+    def _planned(self, job_id: int, exitcode: int) -> None:
+        out = self.job_dir(job_id) / "out"
+        if exitcode != 0:
+            err = out / "error.txt"
+            reason = err.read_text().strip() if err.is_file() else f"the planner exited with code {exitcode}"
+            self.store.set_state(job_id, "failed", reason, only_from=("planning",))
+        elif (out / "print.gcode").is_file():
+            (out / "print.gcode").replace(self.job_dir(job_id) / "print.gcode")
+            self.store.set_state(job_id, "ready", only_from=("planning",))
+        else:
+            self.store.set_state(job_id, "done", "planned; no toolpath plugin produced G-code, so there is "
+                                 "nothing to print", only_from=("planning",))
+
+    def _print(self, job_id: int, link: SerialLink) -> None:
+        lines = [c for c in (clean(x) for x in (self.job_dir(job_id) / "print.gcode").read_text().splitlines()) if c]
+        self.notify.send(STATUS=f"printing job {job_id}")
+        result = link.run_job(lines, on_progress=lambda stats: self.notify.watchdog())
+        link.port.close()
+        if result.finished:
+            self.store.set_state(job_id, "done", only_from=("printing",))
+        elif not link.cancelled:
+            self.store.set_state(job_id, "failed", result.reason, only_from=("printing",))
+        with self._lock:
+            self._printing = None
+        self.notify.send(STATUS="idle")
+
+    # -- the API --------------------------------------------------------------------------
+
+    def serve(self) -> None:
+        interrupted = self.store.recover()
+        if self.socket.exists():
+            self.socket.unlink()
+        server = _ApiServer(str(self.socket), _ApiHandler)
+        server.daemon_ref = self
+        os.chmod(self.socket, 0o660)
+        threading.Thread(target=server.serve_forever, name="api", daemon=True).start()
+        self.notify.send(READY="1", STATUS=f"listening on {self.socket}"
+                         + (f"; {len(interrupted)} print(s) marked interrupted" if interrupted else ""))
+        try:
+            while not self._stop.is_set():
+                self._schedule()
+                self.notify.watchdog()
+                self._stop.wait(0.1)
+        finally:
+            server.shutdown()
+            server.server_close()
+            self.socket.unlink(missing_ok=True)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
+class _ApiServer(socketserver.ThreadingMixIn, socketserver.UnixStreamServer):
+    daemon_threads = True
+    daemon_ref: Daemon
+
+
+class _ApiHandler(BaseHTTPRequestHandler):
+    server: _ApiServer
+
+    def address_string(self) -> str:
+        return "unix-socket"
+
+    def log_message(self, fmt: str, *args) -> None:
+        pass
+
+    def _reply(self, code: int, data) -> None:
+        body = json.dumps(data).encode()
+        self.send_response(code)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _job_id(self, part: str) -> int | None:
+        return int(part) if part.isdigit() else None
+
+    def do_GET(self) -> None:
+        d = self.server.daemon_ref
+        parts = [p for p in self.path.split("?")[0].split("/") if p]
+        if parts == ["jobs"]:
+            return self._reply(200, d.store.list())
+        if len(parts) == 2 and parts[0] == "jobs" and (job_id := self._job_id(parts[1])) is not None:
+            job = d.store.get(job_id)
+            return self._reply(200, d.describe(job)) if job else self._reply(404, {"error": f"no job {job_id}"})
+        if parts == ["status"]:
+            return self._reply(200, {"printer": d.printer, "profile": d.profile.name,
+                                     "printing": d._printing[0] if d._printing else None,
+                                     "planning": d._planning[0] if d._planning else None})
+        self._reply(404, {"error": f"no such endpoint: {self.path}"})
+
+    def do_POST(self) -> None:
+        d = self.server.daemon_ref
+        parts = [p for p in self.path.split("?")[0].split("/") if p]
+        length = int(self.headers.get("Content-Length") or 0)
+        if length > MAX_UPLOAD:
+            return self._reply(413, {"error": f"upload larger than {MAX_UPLOAD} bytes"})
+        try:
+            body = json.loads(self.rfile.read(length) or b"{}")
+        except json.JSONDecodeError as exc:
+            return self._reply(400, {"error": f"request body is not JSON: {exc}"})
+        try:
+            if parts == ["jobs"]:
+                return self._reply(201, d.submit(body))
+            if len(parts) == 3 and parts[0] == "jobs" and parts[2] == "cancel" and (job_id := self._job_id(parts[1])):
+                return self._reply(200, d.cancel(job_id))
+        except ArxelError as exc:
+            return self._reply(400, {"error": str(exc)})
+        except KeyError as exc:
+            return self._reply(404, {"error": f"no job {exc}"})
+        self._reply(404, {"error": f"no such endpoint: {self.path}"})
+
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command()
+def main_command(printer: str = typer.Option(None, "--printer", envvar="ARXELD_PRINTER",
+                                             help="serial device or pyserial URL of the printer"),
+                 profile: str = typer.Option("generic-marlin-delta", "--profile", envvar="ARXELD_PROFILE"),
+                 state_dir: Path = typer.Option(None, "--state-dir", help="[default: $STATE_DIRECTORY or XDG state]"),
+                 runtime_dir: Path = typer.Option(None, "--runtime-dir", help="[default: $RUNTIME_DIRECTORY or XDG runtime]")) -> None:
+    """Run the arxeld host daemon: job queue, planner and printer link, API on a Unix socket."""
+    try:
+        daemon = Daemon(state_dir or paths.state_dir(), runtime_dir or paths.runtime_dir(), printer, profile)
+    except ArxelError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
+    signal.signal(signal.SIGINT, lambda *_: daemon.stop())
+    typer.echo(f"arxeld: listening on {daemon.socket}", err=True)
+    daemon.serve()
+
+
+def main() -> None:
+    app()

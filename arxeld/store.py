@@ -1,0 +1,84 @@
+"""Job state in SQLite, in the daemon's state directory.
+
+A job is ``queued -> planning -> ready -> printing -> done``, or ends ``failed``,
+``cancelled`` or ``interrupted``. Each change is committed before the daemon acts on it,
+so a crash (even ``kill -9``) loses nothing: on restart a print that was running becomes
+``interrupted`` (never silently resumed) and an interrupted plan is queued again.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+STATES = ("queued", "planning", "ready", "printing", "done", "failed", "cancelled", "interrupted")
+FINAL = ("done", "failed", "cancelled", "interrupted")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    name TEXT NOT NULL,
+    kind TEXT NOT NULL CHECK (kind IN ('plan', 'gcode')),
+    state TEXT NOT NULL,
+    reason TEXT,
+    created REAL NOT NULL,
+    updated REAL NOT NULL
+)
+"""
+
+
+class JobStore:
+    def __init__(self, path: Path):
+        self.path = path
+        self._db = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
+        self._db.row_factory = sqlite3.Row
+        self._lock = threading.Lock()
+        with self._lock:
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute(_SCHEMA)
+
+    def create(self, name: str, kind: str) -> int:
+        now = time.time()
+        with self._lock:
+            cur = self._db.execute("INSERT INTO jobs (name, kind, state, created, updated) VALUES (?, ?, 'queued', ?, ?)",
+                                   (name, kind, now, now))
+            return int(cur.lastrowid)
+
+    def set_state(self, job_id: int, state: str, reason: str | None = None, only_from: tuple = ()) -> bool:
+        """Move a job to ``state``; with ``only_from``, only if it is in one of those states."""
+        if state not in STATES:
+            raise ValueError(state)
+        query = "UPDATE jobs SET state = ?, reason = ?, updated = ? WHERE id = ?"
+        args: list = [state, reason, time.time(), job_id]
+        if only_from:
+            query += f" AND state IN ({','.join('?' * len(only_from))})"
+            args += list(only_from)
+        with self._lock:
+            return self._db.execute(query, args).rowcount == 1
+
+    def get(self, job_id: int) -> dict | None:
+        with self._lock:
+            row = self._db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return dict(row) if row else None
+
+    def list(self) -> list[dict]:
+        with self._lock:
+            return [dict(r) for r in self._db.execute("SELECT * FROM jobs ORDER BY id")]
+
+    def next_in(self, state: str) -> dict | None:
+        with self._lock:
+            row = self._db.execute("SELECT * FROM jobs WHERE state = ? ORDER BY id LIMIT 1", (state,)).fetchone()
+        return dict(row) if row else None
+
+    def recover(self) -> list[int]:
+        """After a restart: running prints are interrupted, interrupted plans are queued again."""
+        now = time.time()
+        with self._lock:
+            printing = [r["id"] for r in self._db.execute("SELECT id FROM jobs WHERE state = 'printing'")]
+            self._db.execute("UPDATE jobs SET state = 'interrupted', reason = 'the daemon stopped while this job was "
+                             "printing; it was not resumed', updated = ? WHERE state = 'printing'", (now,))
+            self._db.execute("UPDATE jobs SET state = 'queued', updated = ? WHERE state = 'planning'", (now,))
+        return printing

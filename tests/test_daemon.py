@@ -1,0 +1,245 @@
+"""The arxeld daemon end to end: a real SQLite file, HTTP over a real Unix socket, a real
+pty to the mock printer, and kill -9."""
+
+import os
+import re
+import signal
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+
+from arxeld import client
+from arxeld.errors import ArxelError
+
+from conftest import EXAMPLES, run_cli
+
+FINAL = ("done", "failed", "cancelled", "interrupted")
+
+
+class Daemon:
+    def __init__(self, tmp_path, printer=None):
+        self.state, self.run = tmp_path / "state", tmp_path / "run"
+        self.sock = self.run / "arxeld.sock"
+        self.printer = printer
+        self.proc = None
+
+    def start(self):
+        args = [sys.executable, "-c", "from arxeld.daemon import main; main()",
+                "--state-dir", str(self.state), "--runtime-dir", str(self.run)]
+        if self.printer:
+            args += ["--printer", self.printer]
+        self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 20
+        while True:  # a socket file left by a killed daemon does not count: it must answer
+            assert self.proc.poll() is None, self.proc.stderr.read()
+            assert time.monotonic() < deadline, "daemon did not start"
+            try:
+                self.api("GET", "/status")
+                return self
+            except ArxelError:
+                time.sleep(0.05)
+
+    def kill9(self):
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self):
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=10)
+
+    def api(self, method, path, body=None):
+        return client.call(self.sock, method, path, body)
+
+    def wait(self, job_id, states=FINAL, timeout=60):
+        deadline = time.monotonic() + timeout
+        while True:
+            job = self.api("GET", f"/jobs/{job_id}")
+            if job["state"] in states:
+                return job
+            assert time.monotonic() < deadline, job
+            time.sleep(0.1)
+
+
+@pytest.fixture
+def mock_printer(tmp_path):
+    log = tmp_path / "executed.txt"
+    proc = subprocess.Popen([sys.executable, "-m", "arxeld.mock.cli", "--pty", "--log", str(log), "speedup=1000"],
+                            stdout=subprocess.PIPE, text=True)
+    tty = proc.stdout.readline().strip()
+    yield tty, log
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    made = []
+
+    def make(printer=None):
+        d = Daemon(tmp_path, printer).start()
+        made.append(d)
+        return d
+
+    yield make
+    for d in made:
+        d.stop()
+
+
+def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
+    d = daemon()
+    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--wait", "--socket", d.sock)
+    assert result.returncode == 0, result.stderr
+    job = d.api("GET", "/jobs/1")
+    assert job["state"] == "done" and "nothing to print" in job["reason"]
+    assert job["artifacts"] == ["grid.json", "report.json"]
+    assert job["report"]["arxels"]["by_level"] == {"0": 8, "1": 104, "2": 256}
+    # The daemon works on uploaded copies under its own state directory.
+    inputs = sorted(p.name for p in (d.state / "jobs" / "1" / "input").iterdir())
+    assert inputs == ["f0-ulna.stl", "job.yaml"]
+    assert "../meshes" not in (d.state / "jobs" / "1" / "input" / "job.yaml").read_text()
+    assert (d.state / "arxeld.sqlite3").is_file()
+
+
+def test_api_socket_is_group_only(daemon):
+    d = daemon()
+    assert stat.S_IMODE(os.stat(d.run).st_mode) == 0o750
+    assert stat.S_IMODE(os.stat(d.sock).st_mode) == 0o660
+
+
+def test_gcode_job_prints_on_the_mock_through_a_pty(daemon, mock_printer):
+    tty, log = mock_printer
+    d = daemon(printer=tty)
+    result = run_cli("submit", EXAMPLES / "gcode" / "bringup.gcode", "--wait", "--socket", d.sock)
+    assert result.returncode == 0, result.stderr
+    sent = [c.split(";")[0].strip() for c in (EXAMPLES / "gcode" / "bringup.gcode").read_text().splitlines()]
+    sent = [c for c in sent if c]
+    executed = [c for c in log.read_text().splitlines() if not c.startswith(("M105", "M110", "M115", "M155"))]
+    assert executed == sent
+
+
+def test_kill_9_while_printing_leaves_the_job_interrupted(tmp_path, daemon):
+    log = tmp_path / "slow.txt"
+    mock = subprocess.Popen([sys.executable, "-m", "arxeld.mock.cli", "--pty", "--log", str(log), "speedup=1"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        tty = mock.stdout.readline().strip()
+        d = daemon(printer=tty)
+        gcode = tmp_path / "slow.gcode"
+        gcode.write_text("".join(f"G1 X{i % 2 * 20} F1200\n" for i in range(2000)))  # 1 s a line
+        job = d.api("POST", "/jobs", client.upload_for(gcode))
+        d.wait(job["id"], states=("printing",))
+        time.sleep(1.0)
+        d.kill9()
+        again = daemon(printer=tty)
+        job = again.wait(job["id"], states=FINAL, timeout=10)
+        assert job["state"] == "interrupted" and "not resumed" in job["reason"]
+        time.sleep(1.0)
+        assert again.api("GET", f"/jobs/{job['id']}")["state"] == "interrupted"  # and it stays so
+        ran = len(log.read_text().splitlines())
+        assert ran < 100
+        # The daemon still works after the crash.
+        second = again.api("POST", "/jobs", client.upload_for(EXAMPLES / "ulna" / "job.yaml"))
+        assert again.wait(second["id"])["state"] == "done"
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
+
+
+def test_cancel_a_print_stops_it_and_turns_the_heaters_off(tmp_path, daemon):
+    log = tmp_path / "slow.txt"
+    mock = subprocess.Popen([sys.executable, "-m", "arxeld.mock.cli", "--pty", "--log", str(log), "speedup=5"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        d = daemon(printer=mock.stdout.readline().strip())
+        gcode = tmp_path / "slow.gcode"
+        gcode.write_text("".join(f"G1 X{i % 2 * 20} F1200\n" for i in range(500)))
+        job = d.api("POST", "/jobs", client.upload_for(gcode))
+        d.wait(job["id"], states=("printing",))
+        result = run_cli("cancel", job["id"], "--socket", d.sock)
+        assert result.returncode == 0 and "cancelled" in result.stdout
+        assert d.wait(job["id"])["state"] == "cancelled"
+        # Heaters off queues behind the moves already in the firmware (~20 of them, 0.2 s each).
+        deadline = time.monotonic() + 20
+        while "M104 S0" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        executed = log.read_text().splitlines()
+        assert {"M104 S0", "M140 S0"} <= set(executed)
+        assert len([c for c in executed if c.startswith("G1")]) < 100
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
+
+
+def test_bad_job_is_refused_with_one_line_before_upload(daemon, tmp_path):
+    d = daemon()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("mesh: nowhere.stl\n")
+    result = run_cli("submit", bad, "--socket", d.sock)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "mesh: mesh file" in result.stderr and "not found" in result.stderr
+    assert d.api("GET", "/jobs") == []
+
+
+def test_daemon_rejects_unsafe_upload_names(daemon):
+    d = daemon()
+    with pytest.raises(ArxelError, match="not a plain file name"):
+        d.api("POST", "/jobs", {"name": "x", "job": "mesh: ../../etc/passwd.stl\n", "files": {"../evil.stl": ""}})
+
+
+def test_no_daemon_is_a_clear_error(tmp_path):
+    result = run_cli("jobs", "--socket", tmp_path / "none.sock")
+    assert result.returncode == 2 and "no arxeld listening" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_systemd_notify_ready_status_and_watchdog(tmp_path):
+    import socket as pysocket
+
+    addr = tmp_path / "notify.sock"
+    listener = pysocket.socket(pysocket.AF_UNIX, pysocket.SOCK_DGRAM)
+    listener.bind(str(addr))
+    listener.settimeout(15)
+    env = dict(os.environ, NOTIFY_SOCKET=str(addr), WATCHDOG_USEC="400000")
+    proc = subprocess.Popen([sys.executable, "-c", "from arxeld.daemon import main; main()", "--state-dir",
+                             str(tmp_path / "s"), "--runtime-dir", str(tmp_path / "r")], env=env, stderr=subprocess.PIPE)
+    try:
+        messages = [listener.recv(4096).decode() for _ in range(3)]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        listener.close()
+    assert "READY=1" in messages[0] and "STATUS=listening on" in messages[0]
+    assert messages[1:] == ["WATCHDOG=1", "WATCHDOG=1"]
+
+
+def test_systemd_unit_verifies(tmp_path):
+    import shutil
+
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is not installed")
+    from conftest import ROOT
+
+    arxeld = shutil.which("arxeld") or str(tmp_path / "arxeld")
+    unit = (ROOT / "systemd" / "arxeld.service").read_text().replace("/opt/arxeld/bin/arxeld", arxeld)
+    (tmp_path / "arxeld.service").write_text(unit)
+    if not shutil.which("arxeld"):
+        (tmp_path / "arxeld").write_text("#!/bin/sh\n")
+        (tmp_path / "arxeld").chmod(0o755)
+    result = subprocess.run([analyze, "verify", str(tmp_path / "arxeld.service")], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "arxeld.service" not in result.stderr, result.stderr
+    assert "Type=notify" in unit and not re.search(r"^PrivateDevices=", unit, re.M)
+
+
+def test_unreachable_printer_fails_the_job_not_the_daemon(daemon, tmp_path):
+    d = daemon(printer="/dev/ttyNOPE7")
+    gcode = tmp_path / "a.gcode"
+    gcode.write_text("G28\n")
+    job = d.api("POST", "/jobs", client.upload_for(gcode))
+    job = d.wait(job["id"])
+    assert job["state"] == "failed" and "cannot open /dev/ttyNOPE7" in job["reason"]
+    assert d.api("GET", "/status")["printer"] == "/dev/ttyNOPE7"
