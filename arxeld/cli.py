@@ -17,7 +17,7 @@ from . import gridjson
 from .errors import ArxelError, RunFailed
 from .job import load_job
 from .pluginmanager import describe, make_plugin_manager
-from .profile import builtin_names, builtin_path, load_profile
+from .profile import builtin_names, load_profile
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False,
                   help="arxeld client: plan arxel grids, inspect plugins and profiles, stream G-code.")
@@ -123,11 +123,12 @@ def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with ever
            socket: Path = _socket_option()) -> None:
     """Send a job to the arxeld daemon."""
     from . import client, paths
+    from .store import FINAL
 
     sock = socket or paths.socket_path()
     job = client.call(sock, "POST", "/jobs", client.upload_for(file))
     out.print(f"job {job['id']} {job['state']}: {job['name']}", highlight=False)
-    while wait and job["state"] not in ("done", "failed", "cancelled", "interrupted"):
+    while wait and job["state"] not in FINAL:
         time.sleep(0.5)
         job = client.call(sock, "GET", f"/jobs/{job['id']}")
     if wait:

@@ -43,7 +43,8 @@ def call(sock: Path, method: str, path: str, body: dict | None = None):
     finally:
         conn.close()
     if resp.status >= 400:
-        raise ArxelError(None, None, payload.get("error", f"HTTP {resp.status}") if isinstance(payload, dict) else str(payload))
+        message = payload.get("error", f"HTTP {resp.status}") if isinstance(payload, dict) else str(payload)
+        raise ArxelError(None, None, message, "see `arxelctl jobs`" if resp.status == 404 else None)
     return payload
 
 

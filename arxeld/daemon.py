@@ -45,7 +45,7 @@ def _plan_worker(job_file: str, out_dir: str) -> None:
         run(load_job(job_file), make_plugin_manager(), Path(out_dir))
     except ArxelError as exc:
         Path(out_dir, "error.txt").write_text(str(exc) + "\n")
-        raise SystemExit(2)
+        raise SystemExit(2) from None
 
 
 class Daemon:
@@ -272,11 +272,16 @@ def main_command(printer: str = typer.Option(None, "--printer", envvar="ARXELD_P
                  state_dir: Path = typer.Option(None, "--state-dir", help="[default: $STATE_DIRECTORY or XDG state]"),
                  runtime_dir: Path = typer.Option(None, "--runtime-dir", help="[default: $RUNTIME_DIRECTORY or XDG runtime]")) -> None:
     """Run the arxeld host daemon: job queue, planner and printer link, API on a Unix socket."""
+    state, runtime = state_dir or paths.state_dir(), runtime_dir or paths.runtime_dir()
     try:
-        daemon = Daemon(state_dir or paths.state_dir(), runtime_dir or paths.runtime_dir(), printer, profile)
+        daemon = Daemon(state, runtime, printer, profile)
     except ArxelError as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
+    except OSError as exc:
+        typer.echo(f"error: {exc.filename}: {exc.strerror} (fix: give --state-dir and --runtime-dir "
+                   "folders this user can create and write)", err=True)
+        raise typer.Exit(2) from None
     signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
     signal.signal(signal.SIGINT, lambda *_: daemon.stop())
     typer.echo(f"arxeld: listening on {daemon.socket}", err=True)

@@ -79,10 +79,6 @@ class Grid:
     def leaf_centres(self) -> np.ndarray:
         return (self.leaf_ijk() + 0.5) * self.leaf_sizes()[:, None]
 
-    def leaf_corners(self) -> np.ndarray:
-        """(n, 8, 3) boundary vertices of each leaf, the paper's eight coordinates."""
-        return (self.leaf_ijk()[:, None, :] + UNIT_CORNERS[None]) * self.leaf_sizes()[:, None, None]
-
     def level_counts(self) -> dict[str, int]:
         if self.leaves is None:
             return {}

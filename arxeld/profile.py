@@ -6,7 +6,6 @@ by file stem; any other profile is a path.
 
 from __future__ import annotations
 
-import math
 from importlib import resources
 from pathlib import Path
 from typing import Literal
@@ -34,10 +33,6 @@ class Nozzle(_Strict):
     def min_arxel_edge_mm(self) -> float:
         """Smallest arxel a stroke can be printed in: the tip plus clearance from its neighbours."""
         return self.tip_outer_diameter_mm + self.clearance_mm
-
-    @property
-    def cylinder_radius_mm(self) -> float:
-        return self.tip_outer_diameter_mm / 2 + self.cone_length_mm * math.tan(math.radians(self.cone_half_angle_deg))
 
 
 class Filament(_Strict):

@@ -22,12 +22,12 @@ def serve(settings: str = typer.Argument("", help="mock settings as a query stri
         parsed = MockSettings.from_query(settings)
     except ValueError as exc:
         typer.echo(f"error: settings: {exc} (fix: give key=value pairs such as 'baud=250000&speedup=10')", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
     try:
         server = MockServer(parsed, log_path=log)
     except OSError as exc:
         typer.echo(f"error: --log: cannot open {log}: {exc.strerror} (fix: name a writable file)", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     print(server.path, flush=True)
     try:
