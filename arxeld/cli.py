@@ -119,6 +119,7 @@ def _socket_option() -> Path:
 
 @app.command()
 def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
+           print_it: bool = typer.Option(True, "--print/--no-print", help="print it once it is ready and the printer is free"),
            wait: bool = typer.Option(False, "--wait", help="wait until the job ends and print its state"),
            socket: Path = _socket_option()) -> None:
     """Send a job to the arxeld daemon."""
@@ -126,7 +127,7 @@ def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with ever
     from .store import FINAL
 
     sock = socket or paths.socket_path()
-    job = client.call(sock, "POST", "/jobs", client.upload_for(file))
+    job = client.call(sock, "POST", "/jobs", client.upload_for(file) | {"print": print_it})
     out.print(f"job {job['id']} {job['state']}: {job['name']}", highlight=False)
     while wait and job["state"] not in FINAL:
         time.sleep(0.5)
@@ -146,6 +147,15 @@ def jobs(socket: Path = _socket_option()) -> None:
     for job in client.call(socket or paths.socket_path(), "GET", "/jobs"):
         table.add_row(str(job["id"]), job["state"], job["name"], job.get("reason") or "")
     out.print(table)
+
+
+@app.command()
+def start(job_id: int, socket: Path = _socket_option()) -> None:
+    """Print a job that was submitted with --no-print or survived a restart."""
+    from . import client, paths
+
+    job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/start", {})
+    out.print(f"job {job['id']} {job['state']}: prints when the printer is free", highlight=False)
 
 
 @app.command()

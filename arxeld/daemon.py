@@ -73,8 +73,9 @@ class Daemon:
     def submit(self, body: dict) -> dict:
         """Store an upload as a new queued job; raise ArxelError for anything malformed."""
         name = str(body.get("name") or "job")
+        autostart = bool(body.get("print", True))
         if "gcode" in body:
-            job_id = self.store.create(name, "gcode")
+            job_id = self.store.create(name, "gcode", autostart)
             d = self.job_dir(job_id)
             d.mkdir(parents=True)
             (d / "print.gcode").write_text(str(body["gcode"]), encoding="ascii", errors="replace")
@@ -86,7 +87,7 @@ class Daemon:
         for fname in files:
             if not _SAFE_NAME.match(fname):
                 raise ArxelError(name, f"files.{fname}", "not a plain file name", "use arxelctl submit, which renames uploads")
-        job_id = self.store.create(name, "plan")
+        job_id = self.store.create(name, "plan", autostart)
         inp = self.job_dir(job_id) / "input"
         inp.mkdir(parents=True)
         for fname, data in files.items():
@@ -97,6 +98,19 @@ class Daemon:
         except ArxelError as exc:
             self.store.set_state(job_id, "failed", str(exc).replace(str(inp) + "/", ""))
             raise ArxelError(name, exc.key, exc.problem, exc.fix) from None
+        return self.store.get(job_id)
+
+    def start(self, job_id: int) -> dict:
+        """Print a ready job as soon as the printer is free."""
+        job = self.store.get(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        if job["state"] not in ("queued", "planning", "ready"):
+            raise ArxelError(f"job {job_id}", "state", f"is {job['state']}; only a queued, planning or ready job "
+                             "can be started", "submit it again")
+        if not self.printer:
+            raise ArxelError(f"job {job_id}", "--printer", "this daemon has no printer", "start arxeld with --printer")
+        self.store.set_autostart(job_id, True)
         return self.store.get(job_id)
 
     def cancel(self, job_id: int) -> dict:
@@ -138,7 +152,7 @@ class Daemon:
                     proc.start()
                     self._planning = (job["id"], proc)
             if self._printing is None and self.printer:
-                job = self.store.next_in("ready")
+                job = self.store.next_in("ready", autostart_only=True)
                 if job is not None and self.store.set_state(job["id"], "printing", only_from=("ready",)):
                     try:
                         port = open_port(self.printer, self.profile.firmware.baud)
@@ -253,8 +267,11 @@ class _ApiHandler(BaseHTTPRequestHandler):
         try:
             if parts == ["jobs"]:
                 return self._reply(201, d.submit(body))
-            if len(parts) == 3 and parts[0] == "jobs" and parts[2] == "cancel" and (job_id := self._job_id(parts[1])):
-                return self._reply(200, d.cancel(job_id))
+            if len(parts) == 3 and parts[0] == "jobs" and (job_id := self._job_id(parts[1])):
+                if parts[2] == "cancel":
+                    return self._reply(200, d.cancel(job_id))
+                if parts[2] == "start":
+                    return self._reply(200, d.start(job_id))
         except ArxelError as exc:
             return self._reply(400, {"error": str(exc)})
         except KeyError as exc:

@@ -23,6 +23,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     kind TEXT NOT NULL CHECK (kind IN ('plan', 'gcode')),
     state TEXT NOT NULL,
     reason TEXT,
+    autostart INTEGER NOT NULL DEFAULT 1,
     created REAL NOT NULL,
     updated REAL NOT NULL
 )
@@ -40,12 +41,16 @@ class JobStore:
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute(_SCHEMA)
 
-    def create(self, name: str, kind: str) -> int:
+    def create(self, name: str, kind: str, autostart: bool = True) -> int:
         now = time.time()
         with self._lock:
-            cur = self._db.execute("INSERT INTO jobs (name, kind, state, created, updated) VALUES (?, ?, 'queued', ?, ?)",
-                                   (name, kind, now, now))
+            cur = self._db.execute("INSERT INTO jobs (name, kind, state, autostart, created, updated) "
+                                   "VALUES (?, ?, 'queued', ?, ?, ?)", (name, kind, int(autostart), now, now))
             return int(cur.lastrowid)
+
+    def set_autostart(self, job_id: int, on: bool) -> None:
+        with self._lock:
+            self._db.execute("UPDATE jobs SET autostart = ? WHERE id = ?", (int(on), job_id))
 
     def set_state(self, job_id: int, state: str, reason: str | None = None, only_from: tuple = ()) -> bool:
         """Move a job to ``state``; with ``only_from``, only if it is in one of those states."""
@@ -68,17 +73,20 @@ class JobStore:
         with self._lock:
             return [dict(r) for r in self._db.execute("SELECT * FROM jobs ORDER BY id")]
 
-    def next_in(self, state: str) -> dict | None:
+    def next_in(self, state: str, autostart_only: bool = False) -> dict | None:
+        query = "SELECT * FROM jobs WHERE state = ?" + (" AND autostart = 1" if autostart_only else "")
         with self._lock:
-            row = self._db.execute("SELECT * FROM jobs WHERE state = ? ORDER BY id LIMIT 1", (state,)).fetchone()
+            row = self._db.execute(query + " ORDER BY id LIMIT 1", (state,)).fetchone()
         return dict(row) if row else None
 
     def recover(self) -> list[int]:
-        """After a restart: running prints are interrupted, interrupted plans are queued again."""
+        """After a restart: running prints are interrupted, interrupted plans are queued again,
+        and nothing starts printing by itself (the bed may not be clear)."""
         now = time.time()
         with self._lock:
             printing = [r["id"] for r in self._db.execute("SELECT id FROM jobs WHERE state = 'printing'")]
             self._db.execute("UPDATE jobs SET state = 'interrupted', reason = 'the daemon stopped while this job was "
                              "printing; it was not resumed', updated = ? WHERE state = 'printing'", (now,))
             self._db.execute("UPDATE jobs SET state = 'queued', updated = ? WHERE state = 'planning'", (now,))
+            self._db.execute("UPDATE jobs SET autostart = 0 WHERE state IN ('queued', 'ready')")
         return printing

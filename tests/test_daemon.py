@@ -141,6 +141,13 @@ def test_kill_9_while_printing_leaves_the_job_interrupted(tmp_path, daemon):
         assert again.api("GET", f"/jobs/{job['id']}")["state"] == "interrupted"  # and it stays so
         ran = len(log.read_text().splitlines())
         assert ran < 100
+        # A ready job does not start by itself after a restart: the bed may not be clear.
+        waiting = again.api("POST", "/jobs", client.upload_for(EXAMPLES / "gcode" / "bringup.gcode") | {"print": False})
+        time.sleep(0.5)
+        assert again.api("GET", f"/jobs/{waiting['id']}")["state"] == "ready"
+        assert again.api("POST", f"/jobs/{waiting['id']}/start", {})["autostart"] == 1
+        assert again.wait(waiting["id"], states=("printing",) + FINAL)["state"] == "printing"
+        assert again.api("POST", f"/jobs/{waiting['id']}/cancel", {})["state"] == "cancelled"
         # The daemon still works after the crash.
         second = again.api("POST", "/jobs", client.upload_for(EXAMPLES / "ulna" / "job.yaml"))
         assert again.wait(second["id"])["state"] == "done"
@@ -243,3 +250,18 @@ def test_unreachable_printer_fails_the_job_not_the_daemon(daemon, tmp_path):
     job = d.wait(job["id"])
     assert job["state"] == "failed" and "cannot open /dev/ttyNOPE7" in job["reason"]
     assert d.api("GET", "/status")["printer"] == "/dev/ttyNOPE7"
+
+
+def test_ready_jobs_do_not_start_after_a_restart(daemon, tmp_path):
+    d = daemon()  # no printer yet: the job waits, ready and meant to print
+    gcode = tmp_path / "a.gcode"
+    gcode.write_text("G28\n")
+    job = d.api("POST", "/jobs", client.upload_for(gcode))
+    assert d.api("GET", f"/jobs/{job['id']}")["autostart"] == 1
+    d.stop()
+    again = daemon(printer="/dev/ttyNOPE8")
+    time.sleep(0.5)
+    assert again.api("GET", f"/jobs/{job['id']}")["state"] == "ready"
+    result = run_cli("start", job["id"], "--socket", again.sock)
+    assert result.returncode == 0, result.stderr
+    assert again.wait(job["id"])["state"] == "failed"  # it tried: this printer does not exist
