@@ -40,6 +40,8 @@ def call(sock: Path, method: str, path: str, body: dict | None = None):
                          "start it (systemctl start arxeld, or run arxeld) or pass --socket") from None
     except PermissionError:
         raise ArxelError(sock, None, "permission denied", "add yourself to the daemon's group (arxeld)") from None
+    except (http.client.HTTPException, ConnectionError, TimeoutError) as exc:
+        raise ArxelError(sock, None, f"the daemon did not answer properly ({exc})", "see its log: journalctl -u arxeld") from None
     finally:
         conn.close()
     if resp.status >= 400:

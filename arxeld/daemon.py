@@ -83,15 +83,16 @@ class Daemon:
             return self.store.get(job_id)
         if "job" not in body:
             raise ArxelError(name, None, "upload has neither 'job' nor 'gcode'", "use arxelctl submit")
-        files = body.get("files") or {}
-        for fname in files:
+        files = {}
+        for fname, data in (body.get("files") or {}).items():
             if not _SAFE_NAME.match(fname):
                 raise ArxelError(name, f"files.{fname}", "not a plain file name", "use arxelctl submit, which renames uploads")
+            files[fname] = base64.b64decode(data, validate=True)  # before any job exists
         job_id = self.store.create(name, "plan", autostart)
         inp = self.job_dir(job_id) / "input"
         inp.mkdir(parents=True)
         for fname, data in files.items():
-            (inp / fname).write_bytes(base64.b64decode(data))
+            (inp / fname).write_bytes(data)
         (inp / "job.yaml").write_text(str(body["job"]), encoding="utf-8")
         try:
             load_job(inp / "job.yaml")
@@ -143,7 +144,7 @@ class Daemon:
                     self._planning = None
                     self._planned(job_id, proc.exitcode)
             if self._planning is None:
-                job = self.store.next_in("queued")
+                job = self.store.next_in("queued", kind="plan")
                 if job is not None and self.store.set_state(job["id"], "planning", only_from=("queued",)):
                     d = self.job_dir(job["id"])
                     ctx = multiprocessing.get_context("spawn")
@@ -276,6 +277,8 @@ class _ApiHandler(BaseHTTPRequestHandler):
             return self._reply(400, {"error": str(exc)})
         except KeyError as exc:
             return self._reply(404, {"error": f"no job {exc}"})
+        except (ValueError, TypeError, AttributeError) as exc:  # base64, types: a malformed upload
+            return self._reply(400, {"error": f"malformed request: {exc}"})
         self._reply(404, {"error": f"no such endpoint: {self.path}"})
 
 

@@ -73,10 +73,15 @@ class JobStore:
         with self._lock:
             return [dict(r) for r in self._db.execute("SELECT * FROM jobs ORDER BY id")]
 
-    def next_in(self, state: str, autostart_only: bool = False) -> dict | None:
-        query = "SELECT * FROM jobs WHERE state = ?" + (" AND autostart = 1" if autostart_only else "")
+    def next_in(self, state: str, kind: str | None = None, autostart_only: bool = False) -> dict | None:
+        """The oldest job in ``state`` (of ``kind``; meant to print)."""
+        query, args = "SELECT * FROM jobs WHERE state = ?", [state]
+        if kind:
+            query, args = query + " AND kind = ?", args + [kind]
+        if autostart_only:
+            query += " AND autostart = 1"
         with self._lock:
-            row = self._db.execute(query + " ORDER BY id LIMIT 1", (state,)).fetchone()
+            row = self._db.execute(query + " ORDER BY id LIMIT 1", args).fetchone()
         return dict(row) if row else None
 
     def recover(self) -> list[int]:

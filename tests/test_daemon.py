@@ -265,3 +265,15 @@ def test_ready_jobs_do_not_start_after_a_restart(daemon, tmp_path):
     result = run_cli("start", job["id"], "--socket", again.sock)
     assert result.returncode == 0, result.stderr
     assert again.wait(job["id"])["state"] == "failed"  # it tried: this printer does not exist
+
+
+def test_malformed_uploads_are_400_not_crashes(daemon):
+    d = daemon()
+    with pytest.raises(ArxelError, match="malformed request"):
+        d.api("POST", "/jobs", {"name": "x", "job": "mesh: f0-a.stl\n", "files": {"f0-a.stl": "%%%not base64"}})
+    with pytest.raises(ArxelError, match="neither 'job' nor 'gcode'"):
+        d.api("POST", "/jobs", {"name": "x"})
+    with pytest.raises(ArxelError, match="no job 42"):
+        d.api("POST", "/jobs/42/cancel", {})
+    assert d.api("GET", "/status")["printer"] is None  # still serving
+    assert d.api("GET", "/jobs") == []  # and no half-made job was left behind
