@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .grid import Grid
 from .inside import inside_cells
 from .job import LoadedJob, Region
 from .meshio import load_mesh
@@ -42,13 +43,13 @@ def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, chunk: int = 
     return out
 
 
-def region_mask(region: Region, job: LoadedJob, origin_mm: np.ndarray, points: np.ndarray,
-                resolution: float, shape: tuple[int, int, int], flat: np.ndarray, index: int) -> np.ndarray:
-    """Which ``points`` (centres of base cells ``flat``) lie inside ``region``."""
+def region_mask(region: Region, index: int, job: LoadedJob, grid: Grid, flat: np.ndarray,
+                points: np.ndarray) -> np.ndarray:
+    """Which ``points``, the centres of base cells ``flat``, lie inside region number ``index``."""
     k = job.job.mm_per_unit
 
     def to_grid(p) -> np.ndarray:
-        return np.asarray(p, dtype=np.float64) * k - origin_mm
+        return np.asarray(p, dtype=np.float64) * k - grid.origin_mm
 
     if region.sphere is not None:
         d = points - to_grid(region.sphere.center)
@@ -62,5 +63,5 @@ def region_mask(region: Region, job: LoadedJob, origin_mm: np.ndarray, points: n
         return distance_to_polyline(points, line) < region.spline.radius * k
     mesh = load_mesh(job.resolve(region.mesh.path), k, key=f"regions[{index}].mesh.path", job_file=job.path)
     closed = mesh.is_watertight and mesh.is_winding_consistent
-    inside, _ = inside_cells(mesh.triangles - origin_mm, resolution, shape, closed)
+    inside, _ = inside_cells(mesh.triangles - grid.origin_mm, grid.resolution_mm, grid.shape, closed)
     return inside.ravel()[flat]

@@ -26,7 +26,7 @@ def arxel_subdivide(job, grid):
     level = np.zeros(len(flat), dtype=np.int64)
     owner = np.full(len(flat), -1, dtype=np.int64)
     for i, region in enumerate(regions):  # a loop over regions; each test is vectorised
-        hit = region_mask(region, job, grid.origin_mm, centres, grid.resolution_mm, grid.shape, flat, i)
+        hit = region_mask(region, i, job, grid, flat, centres)
         take = hit & ((owner == -1) | (region.level > level))
         level[take] = region.level
         owner[take] = i
@@ -34,22 +34,25 @@ def arxel_subdivide(job, grid):
     min_edge = job.profile.nozzle.min_arxel_edge_mm
     cap = max(0, int(math.floor(math.log2(grid.resolution_mm / min_edge) + 1e-9)))
     capped = level > cap
+    names = [r.name or f"region-{i}" for i, r in enumerate(regions)]
     for i in np.unique(owner[capped]):
         r = regions[i]
         grid.warnings.append(
-            f"region '{r.name or f'region-{i}'}' asks for level {r.level} (child edge "
+            f"region '{names[i]}' asks for level {r.level} (child edge "
             f"{grid.resolution_mm / 2 ** r.level:.3g} mm) but profile '{job.profile.name}' prints arxels of at "
             f"least {min_edge:.3g} mm: capped at level {cap}")
     level = np.minimum(level, cap)
 
-    names = [r.name or f"region-{i}" for i, r in enumerate(regions)]
-    default_material = job.job.defaults.material or job.profile.filament.material
+    defaults = job.job.defaults
+    default_material = defaults.material or job.profile.filament.material
     materials = [default_material] + sorted({r.material for r in regions if r.material} - {default_material})
+    # One row per region and a last one for arxels outside every region.
     per_region = {
-        "density": np.array([r.density if r.density is not None else job.job.defaults.density for r in regions] + [job.job.defaults.density]),
-        "opacity": np.array([r.opacity if r.opacity is not None else job.job.defaults.opacity for r in regions] + [job.job.defaults.opacity]),
-        "material": np.array([materials.index(r.material or default_material) for r in regions] + [0]),
+        attr: np.array([getattr(r, attr) if getattr(r, attr) is not None else getattr(defaults, attr) for r in regions]
+                       + [getattr(defaults, attr)])
+        for attr in ("density", "opacity")
     }
+    per_region["material"] = np.array([materials.index(r.material or default_material) for r in regions] + [0])
 
     nx, ny, nz = grid.shape
     base_ijk = np.stack(np.unravel_index(flat, grid.shape), axis=-1)
