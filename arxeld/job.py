@@ -27,11 +27,11 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _existing_file(value: str, info: ValidationInfo, suffixes: tuple[str, ...] = MESH_SUFFIXES) -> str:
+def _existing_mesh(value: str, info: ValidationInfo) -> str:
     base = (info.context or {}).get("base_dir")
     path = Path(value) if base is None or Path(value).is_absolute() else Path(base) / value
-    if Path(value).suffix.lower() not in suffixes:
-        raise ValueError(f"'{value}' is not a mesh format arxeld reads; use one of {', '.join(suffixes)}")
+    if Path(value).suffix.lower() not in MESH_SUFFIXES:
+        raise ValueError(f"'{value}' is not a mesh format arxeld reads; use one of {', '.join(MESH_SUFFIXES)}")
     if base is not None and not path.is_file():
         raise ValueError(f"mesh file '{path}' not found; paths are relative to the job file")
     return value
@@ -67,7 +67,7 @@ class RegionMesh(_Strict):
     @field_validator("path")
     @classmethod
     def _exists(cls, v: str, info: ValidationInfo) -> str:
-        return _existing_file(v, info)
+        return _existing_mesh(v, info)
 
 
 class Region(_Strict):
@@ -157,7 +157,7 @@ class Job(_Strict):
     @field_validator("mesh")
     @classmethod
     def _mesh_exists(cls, v: str, info: ValidationInfo) -> str:
-        return _existing_file(v, info)
+        return _existing_mesh(v, info)
 
     @property
     def mm_per_unit(self) -> float:

@@ -48,8 +48,9 @@ def stage_caller(pm: pluggy.PluginManager, stage: str, replacement: str | None, 
             raise ArxelError(job_file, f"stages.{stage}", f"no plugin named '{replacement}' ({exc})",
                              f"install it, or name a loaded plugin: {known}") from None
         pm.register(plugin, name=replacement)
-    others = [impl.plugin for impl in hook.get_hookimpls() if impl.plugin is not plugin]
-    if len(others) == len(hook.get_hookimpls()):
+    impls = hook.get_hookimpls()  # again: registering the replacement may have added one
+    others = [impl.plugin for impl in impls if impl.plugin is not plugin]
+    if len(others) == len(impls):
         raise ArxelError(job_file, f"stages.{stage}", f"plugin '{replacement}' does not implement arxel_{stage}",
                          f"name a plugin with an arxel_{stage} hookimpl (see `arxelctl plugins`)")
     return pm.subset_hook_caller(f"arxel_{stage}", remove_plugins=others)
