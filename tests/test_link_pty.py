@@ -41,6 +41,7 @@ def test_clean_stream_runs_every_line_once_in_order():
     assert result.finished, result.reason
     assert job_commands(server) == job
     assert result.stats.resent == 0 and result.stats.timeouts == 0
+    assert server.firmware.overruns == 0  # the window never overfilled the 128-byte RX buffer
 
 
 @pytest.mark.parametrize("faults", [
@@ -54,6 +55,10 @@ def test_faults_through_a_real_tty(faults):
     result, server = stream(f"baud=1000000&speedup=1000&seed=5&{faults}", job, ok_timeout_s=0.3)
     assert result.finished, result.reason
     assert job_commands(server) == job
+    if "corrupt_rx" in faults:  # the faults really happened
+        assert server.firmware.corrupted_rx > 0 and result.stats.resend_requests > 0
+    if "corrupt_tx" in faults:
+        assert server.firmware.corrupted_tx > 0
 
 
 def test_busy_long_commands_through_a_real_tty():

@@ -61,6 +61,7 @@ class MockSettings:
         return cls(**values)
 
 
+_BANNER = "start\necho:Marlin (arxeld mock)\n"
 _WORD = re.compile(r"([A-Z])\s*(-?\d*\.?\d+)")
 LONG_WAITS_FOR_PLANNER = {"G4", "G28", "M400", "M109", "M190"}
 _KNOWN = {"M104", "M140", "M105", "M155", "M115", "M112", "G90", "G91", "G92", "M110", "M108", "M410", "M82", "M83",
@@ -109,7 +110,7 @@ class MockMarlin:
         self._tx_line_noise = 0
         self.out = bytearray()
         if announce:
-            self._say("start\necho:Marlin (arxeld mock)\n")
+            self._say(_BANNER)
 
     # -- I/O boundary ----------------------------------------------------------------------
 
@@ -150,7 +151,7 @@ class MockMarlin:
                 self.wire.clear()  # bytes sent while the board boots are lost
                 return
             self._start_at = None
-            self._say("start\necho:Marlin (arxeld mock)\n")
+            self._say(_BANNER)
         if self.disconnected or self.halted:
             self.wire.clear()
             return
@@ -159,13 +160,7 @@ class MockMarlin:
             arrived = self._arrive(now)
             progressed = arrived
             if now >= self.stall_until:
-                while len(self.queue) < self.s.bufsize and not self.halted:
-                    i = self.rx.find(b"\n")
-                    if i < 0:
-                        break
-                    line = bytes(self.rx[:i])
-                    del self.rx[:i + 1]
-                    self._read_line(line, now)
+                while not self.halted and self._take_line(now):
                     progressed = True
                     if self.disconnected:
                         return
@@ -182,6 +177,16 @@ class MockMarlin:
         elif self.s.wait_after and not self.waited and now - self.idle_since >= self.s.wait_after:
             self.waited = True
             self._say("wait\n")
+
+    def _take_line(self, now: float) -> bool:
+        """Read one complete line from RX into the command queue, if both allow it."""
+        i = self.rx.find(b"\n")
+        if i < 0 or len(self.queue) >= self.s.bufsize:
+            return False
+        line = bytes(self.rx[:i])
+        del self.rx[:i + 1]
+        self._read_line(line, now)
+        return True
 
     def _arrive(self, now: float) -> bool:
         """Move the bytes that have finished crossing the wire into the RX buffer."""
@@ -204,11 +209,7 @@ class MockMarlin:
             # Let the firmware drain complete lines before declaring an overrun.
             self.rx += chunk[:room]
             rest = chunk[room:]
-            while rest and len(self.queue) < self.s.bufsize and b"\n" in self.rx:
-                i = self.rx.find(b"\n")
-                line = bytes(self.rx[:i])
-                del self.rx[:i + 1]
-                self._read_line(line, now)
+            while rest and self._take_line(now):
                 take = max(0, self.s.rx_buffer - 1 - len(self.rx))
                 self.rx += rest[:take]
                 rest = rest[take:]
