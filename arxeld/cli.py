@@ -77,20 +77,21 @@ def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
          flow: str = typer.Option("auto", "--flow", help="auto | rx_bytes | stop_and_wait"),
          ok_timeout: float = typer.Option(4.0, "--ok-timeout", help="seconds without a reply before poking with M105")) -> None:
     """Stream a G-code file straight to a port, without the daemon (bring-up and debugging)."""
-    from .gcode.lines import clean
+    from .gcode.lines import commands as gcode_commands
     from .gcode.protocol import LinkSettings
     from .serial_link import SerialLink, open_port
 
     if not gcode.is_file():
         raise ArxelError(gcode, None, "file not found", "check the path of the G-code file")
     prof = load_profile(profile, base_dir=Path.cwd(), key="--profile")
-    if flow not in ("auto", "rx_bytes", "stop_and_wait"):
-        raise ArxelError(None, "--flow", f"unknown flow control '{flow}'", "use auto, rx_bytes or stop_and_wait")
     try:
-        commands = [c for c in (clean(l) for l in gcode.read_text(encoding="ascii").splitlines()) if c]
+        commands = gcode_commands(gcode.read_text(encoding="ascii"))
     except UnicodeDecodeError as exc:
         raise ArxelError(gcode, f"byte {exc.start}", "not ASCII G-code", "export the G-code as plain ASCII") from None
-    settings = LinkSettings(rx_buffer_bytes=prof.firmware.rx_buffer_bytes, flow=flow, ok_timeout_s=ok_timeout)
+    try:
+        settings = LinkSettings(rx_buffer_bytes=prof.firmware.rx_buffer_bytes, flow=flow, ok_timeout_s=ok_timeout)
+    except ValueError as exc:  # LinkSettings knows the flow modes
+        raise ArxelError(None, "--flow", str(exc), "use auto, rx_bytes or stop_and_wait") from None
     link = SerialLink(open_port(port, baud or prof.firmware.baud), settings,
                       log=lambda text: err.print(f"[dim]{text}[/]", highlight=False))
     with Progress(TextColumn("streaming"), BarColumn(), TextColumn("{task.completed}/{task.total} lines"),

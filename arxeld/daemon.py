@@ -23,7 +23,7 @@ import typer
 
 from . import paths
 from .errors import ArxelError
-from .gcode.lines import clean
+from .gcode.lines import commands
 from .gcode.protocol import LinkSettings
 from .job import load_job
 from .profile import load_profile
@@ -178,7 +178,7 @@ class Daemon:
                                  "nothing to print", only_from=("planning",))
 
     def _print(self, job_id: int, link: SerialLink) -> None:
-        lines = [c for c in (clean(x) for x in (self.job_dir(job_id) / "print.gcode").read_text().splitlines()) if c]
+        lines = commands((self.job_dir(job_id) / "print.gcode").read_text(encoding="ascii", errors="replace"))
         self.notify.send(STATUS=f"printing job {job_id}")
         result = link.run_job(lines, on_progress=lambda stats: self.notify.watchdog())
         link.port.close()

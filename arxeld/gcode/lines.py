@@ -25,6 +25,11 @@ def clean(line: str) -> str:
     return line.split(";", 1)[0].strip()
 
 
+def commands(text: str) -> list[str]:
+    """The commands of a G-code file: comments and blank lines dropped."""
+    return [c for c in (clean(line) for line in text.splitlines()) if c]
+
+
 LONG_COMMANDS = frozenset({"G4", "G28", "G29", "M109", "M190", "M191", "M400", "M600", "M303"})
 
 
