@@ -7,12 +7,14 @@ same units, scale and translation as the mesh.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model, field_validator, model_validator
 
 from .errors import ArxelError, load_yaml, validate
+from .facts import STAGES
 from .profile import Profile, load_profile
 
 UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
@@ -127,18 +129,9 @@ class Output(_Strict):
     preview: bool = False
 
 
-STAGES = ("discretise", "subdivide", "grammar", "solve", "budget", "toolpath")
-
-
-class Stages(_Strict):
-    """Replacement plugins per stage, by plugin name or importable module."""
-
-    discretise: str | None = None
-    subdivide: str | None = None
-    grammar: str | None = None
-    solve: str | None = None
-    budget: str | None = None
-    toolpath: str | None = None
+# Replacement plugins per stage, by plugin name (or, outside the daemon, importable module):
+# one optional key per stage of ``STAGES``.
+Stages = create_model("Stages", __base__=_Strict, **{stage: (str | None, None) for stage in STAGES})
 
 
 class Job(_Strict):
@@ -165,14 +158,26 @@ class Job(_Strict):
         return UNIT_MM[self.units] * self.scale
 
 
-class LoadedJob:
-    """A validated job with its resolved paths and profile."""
+@dataclass(frozen=True)
+class PlanLimits:
+    """How large a plan may grow before anything is allocated; sized for a Raspberry Pi.
 
-    def __init__(self, job: Job, path: Path, profile: Profile):
+    The daemon takes them from its configuration; ``arxelctl plan`` uses the defaults.
+    """
+
+    max_cells: int = 50_000_000  # base cells nx·ny·nz (one byte each in ``inside``)
+    max_leaves: int = 5_000_000  # leaves after subdivision (about 100 bytes each through the pipeline)
+
+
+class LoadedJob:
+    """A validated job with its resolved paths, profile and plan limits."""
+
+    def __init__(self, job: Job, path: Path, profile: Profile, limits: PlanLimits = PlanLimits()):
         self.job = job
         self.path = path
         self.dir = path.parent
         self.profile = profile
+        self.limits = limits
 
     def resolve(self, relative: str) -> Path:
         p = Path(relative)
@@ -183,12 +188,12 @@ class LoadedJob:
         return self.job.resolution or self.profile.resolution_mm
 
 
-def load_job(path: str | Path) -> LoadedJob:
+def load_job(path: str | Path, limits: PlanLimits = PlanLimits()) -> LoadedJob:
     """Read, validate and resolve a job file; any problem is an ArxelError naming file and key."""
     path = Path(path).resolve()
     job = validate(Job, load_yaml(path), path, context={"base_dir": path.parent})
     profile = load_profile(job.profile, base_dir=path.parent, referrer=path)
-    loaded = LoadedJob(job, path, profile)
+    loaded = LoadedJob(job, path, profile, limits)
     if loaded.resolution_mm < profile.nozzle.min_arxel_edge_mm:
         raise ArxelError(path, "resolution", f"{loaded.resolution_mm} mm is below the smallest printable arxel "
                          f"({profile.nozzle.min_arxel_edge_mm} mm for profile '{profile.name}')",

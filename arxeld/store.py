@@ -13,8 +13,8 @@ import threading
 import time
 from pathlib import Path
 
-STATES = ("queued", "planning", "ready", "printing", "done", "failed", "cancelled", "interrupted")
-FINAL = ("done", "failed", "cancelled", "interrupted")
+from .facts import FINAL_STATES as FINAL
+from .facts import JOB_STATES as STATES
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
