@@ -124,8 +124,8 @@ def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with ever
            wait: bool = typer.Option(False, "--wait", help="wait until the job ends and print its state"),
            socket: Path = _socket_option()) -> None:
     """Send a job to the arxeld daemon."""
-    from . import client, paths
-    from .store import FINAL
+    from .daemon import client, paths
+    from .facts import FINAL_STATES as FINAL
 
     sock = socket or paths.socket_path()
     job = client.call(sock, "POST", "/jobs", client.upload_for(file) | {"print": print_it})
@@ -142,7 +142,7 @@ def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with ever
 @app.command()
 def jobs(socket: Path = _socket_option()) -> None:
     """List the daemon's jobs."""
-    from . import client, paths
+    from .daemon import client, paths
 
     table = Table("id", "state", "name", "reason")
     for job in client.call(socket or paths.socket_path(), "GET", "/jobs"):
@@ -153,7 +153,7 @@ def jobs(socket: Path = _socket_option()) -> None:
 @app.command()
 def start(job_id: int, socket: Path = _socket_option()) -> None:
     """Print a job that was submitted with --no-print or survived a restart."""
-    from . import client, paths
+    from .daemon import client, paths
 
     job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/start", {})
     out.print(f"job {job['id']} {job['state']}: prints when the printer is free", highlight=False)
@@ -162,7 +162,7 @@ def start(job_id: int, socket: Path = _socket_option()) -> None:
 @app.command()
 def cancel(job_id: int, socket: Path = _socket_option()) -> None:
     """Cancel a job: a running print stops and its heaters are turned off."""
-    from . import client, paths
+    from .daemon import client, paths
 
     job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/cancel", {})
     out.print(f"job {job['id']} {job['state']}", highlight=False)

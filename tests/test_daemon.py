@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from arxeld import client
+from arxeld.daemon import client
 from arxeld.errors import ArxelError
 
 from conftest import EXAMPLES, run_cli

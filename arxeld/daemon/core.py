@@ -14,31 +14,29 @@ import multiprocessing
 import os
 import re
 import signal
-import socketserver
 import threading
-from http.server import BaseHTTPRequestHandler
 from pathlib import Path
 
 import typer
 
+from ..errors import ArxelError
+from ..gcode.lines import commands
+from ..gcode.protocol import LinkSettings
+from ..job import load_job
+from ..profile import load_profile
+from ..serial_link import SerialLink, open_port
 from . import paths
-from .errors import ArxelError
-from .gcode.lines import commands
-from .gcode.protocol import LinkSettings
-from .job import load_job
-from .profile import load_profile
+from .api import ApiServer, ApiHandler
 from .sdnotify import Notifier
-from .serial_link import SerialLink, open_port
 from .store import JobStore
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,120}$")
-MAX_UPLOAD = 512 * 1024 * 1024
 
 
 def _plan_worker(job_file: str, out_dir: str) -> None:
     """Child process: plan at low priority; a one-line error goes to error.txt."""
-    from .pipeline import run
-    from .pluginmanager import make_plugin_manager
+    from ..pipeline import run
+    from ..pluginmanager import make_plugin_manager
 
     os.nice(10)
     try:
@@ -196,7 +194,7 @@ class Daemon:
         interrupted = self.store.recover()
         if self.socket.exists():
             self.socket.unlink()
-        server = _ApiServer(str(self.socket), _ApiHandler)
+        server = ApiServer(str(self.socket), ApiHandler)
         server.daemon_ref = self
         os.chmod(self.socket, 0o660)
         threading.Thread(target=server.serve_forever, name="api", daemon=True).start()
@@ -214,72 +212,6 @@ class Daemon:
 
     def stop(self) -> None:
         self._stop.set()
-
-
-class _ApiServer(socketserver.ThreadingMixIn, socketserver.UnixStreamServer):
-    daemon_threads = True
-    daemon_ref: Daemon
-
-
-class _ApiHandler(BaseHTTPRequestHandler):
-    server: _ApiServer
-
-    def address_string(self) -> str:
-        return "unix-socket"
-
-    def log_message(self, fmt: str, *args) -> None:
-        pass
-
-    def _reply(self, code: int, data) -> None:
-        body = json.dumps(data).encode()
-        self.send_response(code)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(body)))
-        self.end_headers()
-        self.wfile.write(body)
-
-    def _job_id(self, part: str) -> int | None:
-        return int(part) if part.isdigit() else None
-
-    def do_GET(self) -> None:
-        d = self.server.daemon_ref
-        parts = [p for p in self.path.split("?")[0].split("/") if p]
-        if parts == ["jobs"]:
-            return self._reply(200, d.store.list())
-        if len(parts) == 2 and parts[0] == "jobs" and (job_id := self._job_id(parts[1])) is not None:
-            job = d.store.get(job_id)
-            return self._reply(200, d.describe(job)) if job else self._reply(404, {"error": f"no job {job_id}"})
-        if parts == ["status"]:
-            return self._reply(200, {"printer": d.printer, "profile": d.profile.name,
-                                     "printing": d._printing[0] if d._printing else None,
-                                     "planning": d._planning[0] if d._planning else None})
-        self._reply(404, {"error": f"no such endpoint: {self.path}"})
-
-    def do_POST(self) -> None:
-        d = self.server.daemon_ref
-        parts = [p for p in self.path.split("?")[0].split("/") if p]
-        length = int(self.headers.get("Content-Length") or 0)
-        if length > MAX_UPLOAD:
-            return self._reply(413, {"error": f"upload larger than {MAX_UPLOAD} bytes"})
-        try:
-            body = json.loads(self.rfile.read(length) or b"{}")
-        except json.JSONDecodeError as exc:
-            return self._reply(400, {"error": f"request body is not JSON: {exc}"})
-        try:
-            if parts == ["jobs"]:
-                return self._reply(201, d.submit(body))
-            if len(parts) == 3 and parts[0] == "jobs" and (job_id := self._job_id(parts[1])):
-                if parts[2] == "cancel":
-                    return self._reply(200, d.cancel(job_id))
-                if parts[2] == "start":
-                    return self._reply(200, d.start(job_id))
-        except ArxelError as exc:
-            return self._reply(400, {"error": str(exc)})
-        except KeyError as exc:
-            return self._reply(404, {"error": f"no job {exc}"})
-        except (ValueError, TypeError, AttributeError) as exc:  # base64, types: a malformed upload
-            return self._reply(400, {"error": f"malformed request: {exc}"})
-        self._reply(404, {"error": f"no such endpoint: {self.path}"})
 
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)

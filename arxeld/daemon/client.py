@@ -11,9 +11,9 @@ from pathlib import Path
 
 import yaml
 
-from .errors import ArxelError
-from .job import load_job
-from .profile import builtin_names
+from ..errors import ArxelError
+from ..job import load_job
+from ..profile import builtin_names
 
 
 class _UnixConnection(http.client.HTTPConnection):

@@ -13,8 +13,8 @@ import threading
 import time
 from pathlib import Path
 
-from .facts import FINAL_STATES as FINAL
-from .facts import JOB_STATES as STATES
+from ..facts import FINAL_STATES as FINAL
+from ..facts import JOB_STATES as STATES
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
