@@ -46,7 +46,14 @@ class Grid:
     resolution_mm: float
     origin_mm: np.ndarray  # (3,) scaled-mesh coordinates of the grid-frame origin
     inside: np.ndarray  # bool (nx, ny, nz)
+    triangles: np.ndarray | None = None  # (F, 3, 3) mesh in the grid frame, for finer inside tests
+    closed: bool = True  # the mesh is watertight with consistent winding (one scanline pass is exact)
     leaves: Leaves | None = None
+    grammar: object | None = None  # the arxeld.design.grammar.Grammar the grammar stage chose
+    ranked: list[list[int]] | None = None  # per candidate class: shapes, best fit first
+    fallback: list[list[int]] | None = None  # per class: shapes that leave neighbours most room first
+    leaf_class: np.ndarray | None = None  # (n,) class of each leaf
+    solve: tuple | None = None  # (layout, relations) of the solve stage, which the budget re-checks with
     regions: list[str] = field(default_factory=list)
     materials: list[str] = field(default_factory=list)
     info: dict = field(default_factory=dict)  # facts for report.json, keyed by section

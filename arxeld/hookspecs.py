@@ -1,8 +1,10 @@
 """The hooks every pipeline stage implements, built-in or third-party.
 
 Each stage takes the grid the previous stage returned and returns it changed (or a new
-one). Stage hooks are ``firstresult``: one plugin answers per stage. A job picks a
-replacement with ``stages: {<stage>: <plugin>}``; the runner then calls only that plugin.
+one). The runner chooses one plugin per stage before it starts (``resolve_stages``), calls
+only that one and names it in the report. Every stage hook may also take ``progress``, a
+callable ``progress(done, total)`` for long work; a hookimpl that does not list it is not
+passed it.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
 @hookspec(firstresult=True)
-def arxel_discretise(job):
+def arxel_discretise(job, progress):
     """Load ``job``'s mesh and build the base grid.
 
     ``job`` is a :class:`arxeld.job.LoadedJob`. Return a :class:`arxeld.grid.Grid` whose
@@ -24,7 +26,7 @@ def arxel_discretise(job):
 
 
 @hookspec(firstresult=True)
-def arxel_subdivide(job, grid):
+def arxel_subdivide(job, grid, progress):
     """Split base arxels that lie in interesting areas into 8^level children.
 
     Return the grid with ``grid.leaves`` set: a linear octree of every inside arxel, each
@@ -33,7 +35,7 @@ def arxel_subdivide(job, grid):
 
 
 @hookspec(firstresult=True)
-def arxel_grammar(job, grid, grammars):
+def arxel_grammar(job, grid, grammars, progress):
     """Give each leaf one of the 24 shapes (6 configurations × 4 rotations about Z).
 
     ``grammars`` maps names to what ``arxel_register_grammars`` collected. Return the grid
@@ -42,7 +44,7 @@ def arxel_grammar(job, grid, grammars):
 
 
 @hookspec(firstresult=True)
-def arxel_solve(job, grid):
+def arxel_solve(job, grid, progress):
     """Order and orient leaves so that the nozzle never hits what is already printed.
 
     Return the grid with the ``order`` leaf field set, or raise ArxelError when no
@@ -51,7 +53,7 @@ def arxel_solve(job, grid):
 
 
 @hookspec(firstresult=True)
-def arxel_budget(job, grid):
+def arxel_budget(job, grid, progress):
     """Fit the total printed length under the job's material budget.
 
     Return the grid with shapes of less interesting arxels simplified as needed.
@@ -59,16 +61,19 @@ def arxel_budget(job, grid):
 
 
 @hookspec(firstresult=True)
-def arxel_toolpath(job, grid, out_dir):
+def arxel_toolpath(job, grid, out_dir, progress):
     """Write spatial-printing G-code for the ordered grid into ``out_dir``.
 
-    Return the grid; record the G-code path and its statistics in ``grid.info``.
+    The file is ``out_dir / arxeld.facts.PRINT_GCODE``, which the runner, the report and the
+    daemon read. Return the grid; record the G-code's statistics in ``grid.info``.
     """
 
 
-@hookspec
+@hookspec(historic=True)
 def arxel_register_grammars(register):
     """Add shape grammars: call ``register(name, configurations)`` once per grammar.
 
-    ``configurations`` is a sequence of 6 polylines, each an (n, 3) array in the unit cube.
+    ``configurations`` is a sequence of 6 polylines, each an (n, 3) array in the unit cube
+    (see ``arxeld.design.grammar``). Historic: plugins registered later are called too.
+    Each grammar is checked as it registers; a bad one is refused with its name and shape.
     """

@@ -107,7 +107,7 @@ class Defaults(_Strict):
 
 
 class Grammar(_Strict):
-    """Reserved for the grammar stage: which registered grammar and which of its 6 configurations."""
+    """Which registered grammar, and which of its 6 configurations and 4 rotations a leaf may use."""
 
     name: str = "basic"
     configurations: list[Annotated[int, Field(ge=0, le=5)]] = Field(default=[0, 1, 2, 3, 4, 5], min_length=1)
@@ -115,11 +115,12 @@ class Grammar(_Strict):
 
 
 class Budget(_Strict):
-    """Reserved for the budget stage: the material limit, as filament length or mass."""
+    """The material limit, as filament length or mass (the smaller wins when both are given)."""
 
     max_filament_m: float | None = Field(None, gt=0)
     max_mass_g: float | None = Field(None, gt=0)
-    seed: int = 0
+    seed: int = Field(0, ge=0, lt=2 ** 63)
+    allow_interesting: bool = False  # may swap subdivided (interesting) arxels too
 
 
 class Output(_Strict):
@@ -142,6 +143,7 @@ class Job(_Strict):
     profile: str = "generic-marlin-delta"
     defaults: Defaults = Defaults()
     regions: list[Region] = []
+    supports: bool = Field(True, description="support arxels under overhangs, down to the bed")
     grammar: Grammar = Grammar()
     budget: Budget = Budget()
     output: Output = Output()

@@ -7,18 +7,21 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import pluggy
 
 from .errors import ArxelError
+from .design.grammar import validate as validate_grammar
+from .facts import GRID_JSON, REPORT_JSON, STAGES
 from .gridjson import write_grid_json
-from .job import STAGES, LoadedJob
-from .pluginmanager import stage_caller
+from .job import LoadedJob
+from .pluginmanager import resolve_stages
 
 Progress = Callable[[str, int, int], None]
 
 
-def _stage_args(stage: str, job: LoadedJob, grid, out_dir: Path, grammars: dict) -> dict:
-    args = {"job": job}
+def _stage_args(stage: str, job: LoadedJob, grid, out_dir: Path, grammars: dict, progress) -> dict:
+    args = {"job": job, "progress": progress}
     if stage != "discretise":
         args["grid"] = grid
     if stage == "grammar":
@@ -28,48 +31,55 @@ def _stage_args(stage: str, job: LoadedJob, grid, out_dir: Path, grammars: dict)
     return args
 
 
-def collect_grammars(pm: pluggy.PluginManager) -> dict:
+def collect_grammars(pm: pluggy.PluginManager, cone_half_angle_deg: float) -> dict:
+    """Every registered grammar, each validated as it registers (historic: late plugins too)."""
     grammars: dict = {}
 
     def register(name: str, configurations) -> None:
         if name in grammars:
             raise ArxelError(None, "grammars", f"grammar '{name}' is registered twice", "rename one of them")
-        grammars[name] = configurations
+        grammars[name] = validate_grammar(name, configurations, cone_half_angle_deg)
 
-    pm.hook.arxel_register_grammars(register=register)
+    pm.hook.arxel_register_grammars.call_historic(kwargs={"register": register})
     return grammars
 
 
-def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progress | None = None) -> dict:
-    """Run every stage that some plugin implements; return the report that was written."""
+def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progress | None = None,
+        allow_import: bool = True) -> dict:
+    """Run every stage that some plugin implements; return the report that was written.
+
+    ``allow_import=False`` (the daemon) lets ``stages:`` name only installed plugins.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
-    grammars = collect_grammars(pm)
+    chosen = resolve_stages(pm, job.job.stages.model_dump(exclude_none=True), job.path, allow_import)
+    grammars = collect_grammars(pm, job.profile.nozzle.cone_half_angle_deg)
     stages: dict[str, dict] = {}
     grid = None
     steps = len(STAGES) + 1  # the stages, then writing grid.json
     for i, stage in enumerate(STAGES):
         if progress:
             progress(stage, i, steps)
-        caller = stage_caller(pm, stage, getattr(job.job.stages, stage), job.path)
-        if caller is None:
+        if chosen[stage] is None:
             stages[stage] = {"skipped": f"no plugin implements arxel_{stage}"}
             continue
+        name, caller = chosen[stage]
         if grid is None and stage != "discretise":
             raise ArxelError(job.path, f"stages.{stage}", "an earlier stage produced no grid", "check the discretise plugin")
         t0 = time.perf_counter()
-        result = caller(**_stage_args(stage, job, grid, out_dir, grammars))
+        within = (lambda done, total, i=i, stage=stage: progress(stage, i + done / max(total, 1), steps)) \
+            if progress else (lambda done, total: None)
+        result = caller(**_stage_args(stage, job, grid, out_dir, grammars, within))
         if result is None:
             raise ArxelError(job.path, f"stages.{stage}", f"the {stage} plugin returned no grid",
                              "fix the plugin: stage hooks must return the grid")
         grid = result
-        impl = caller.get_hookimpls()[-1]
-        stages[stage] = {"seconds": round(time.perf_counter() - t0, 6), "plugin": impl.plugin_name}
+        stages[stage] = {"seconds": round(time.perf_counter() - t0, 6), "plugin": name}
     report = build_report(job, grid, stages)
     if job.job.output.grid_json and grid is not None and grid.leaves is not None:
-        on_chunk = (lambda done, total: progress("grid.json", len(STAGES) + done / total, steps)) if progress else None
-        write_grid_json(grid, out_dir / "grid.json", progress=on_chunk)
+        on_chunk = (lambda done, total: progress(GRID_JSON, len(STAGES) + done / total, steps)) if progress else None
+        write_grid_json(grid, out_dir / GRID_JSON, progress=on_chunk)
     if job.job.output.report_json:
-        _write_json(out_dir / "report.json", report)
+        _write_json(out_dir / REPORT_JSON, report)
     return report
 
 
@@ -88,6 +98,9 @@ def build_report(job: LoadedJob, grid, stages: dict) -> dict:
             "shape": list(grid.shape),
         }
         report.update(grid.info)
+        if grid.leaves is not None and (grid.leaves.fields["shape"] >= 0).any():
+            counts = np.bincount(grid.leaves.fields["shape"][grid.leaves.fields["shape"] >= 0], minlength=6)
+            report["shapes"] = {"histogram": {str(c): int(n) for c, n in enumerate(counts)}}
         report["warnings"] = list(grid.warnings)
     return report
 

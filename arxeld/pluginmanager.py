@@ -10,10 +10,10 @@ import pluggy
 from . import hookspecs
 from .errors import ArxelError
 
-BUILTIN_PLUGINS = (
-    "arxeld.plugins.discretise",
-    "arxeld.plugins.subdivide",
-)
+from .facts import STAGES
+
+# The built-in stages are ordinary plugins, one module per stage.
+BUILTIN_PLUGINS = tuple(f"arxeld.plugins.{stage}" for stage in STAGES)
 ENTRY_POINT_GROUP = "arxeld"
 
 
@@ -30,30 +30,59 @@ def make_plugin_manager(entry_points: bool = True, plugins: tuple = ()) -> plugg
     return pm
 
 
-def stage_caller(pm: pluggy.PluginManager, stage: str, replacement: str | None, job_file: Path | None = None):
-    """The hook caller for ``stage``: all its implementations, or only ``replacement``'s.
+def resolve_stages(pm: pluggy.PluginManager, replacements: dict, job_file: Path | None = None,
+                   allow_import: bool = True) -> dict:
+    """Choose each stage's plugin once, up front: ``{stage: (plugin name, caller)}``.
 
-    Returns None when no plugin implements the stage.
+    A job's replacement names a registered plugin or (``allow_import``) an importable module;
+    an imported module is not registered in ``pm``, so its other hooks never replace the
+    built-ins. Without a replacement the stage's one implementation is used; two
+    implementations (a built-in and an entry point, say) are refused until the job names one.
+    A stage with no implementation maps to None.
     """
-    hook = getattr(pm.hook, f"arxel_{stage}")
-    impls = hook.get_hookimpls()
-    if replacement is None:
-        return hook if impls else None
-    plugin = pm.get_plugin(replacement)
-    if plugin is None:
+    chosen: dict = {}
+    for stage in STAGES:
+        hook_name = f"arxel_{stage}"
+        name = replacements.get(stage)
+        impls = getattr(pm.hook, hook_name).get_hookimpls()
+        if name is None:
+            if not impls:
+                chosen[stage] = None
+                continue
+            if len(impls) > 1:
+                names = ", ".join(sorted(i.plugin_name for i in impls))
+                raise ArxelError(job_file, f"stages.{stage}", f"{len(impls)} plugins implement {hook_name} ({names})",
+                                 f"name the one to use: stages: {{{stage}: NAME}}")
+            impl = impls[0]
+            others = [i.plugin for i in impls if i is not impl]
+            chosen[stage] = (impl.plugin_name, pm.subset_hook_caller(hook_name, remove_plugins=others))
+            continue
+        plugin = pm.get_plugin(name)
+        if plugin is not None:
+            impl = next((i for i in impls if i.plugin is plugin), None)
+            if impl is None:
+                raise ArxelError(job_file, f"stages.{stage}", f"plugin '{name}' does not implement {hook_name}",
+                                 f"name a plugin with an {hook_name} hookimpl (see `arxelctl plugins`)")
+            others = [i.plugin for i in impls if i.plugin is not plugin]
+            chosen[stage] = (name, pm.subset_hook_caller(hook_name, remove_plugins=others))
+            continue
+        known = ", ".join(sorted(n for n, _ in pm.list_name_plugin())) or "none"
+        if not allow_import:
+            raise ArxelError(job_file, f"stages.{stage}", f"no plugin named '{name}' is installed",
+                             f"name an installed plugin: {known}")
         try:
-            plugin = importlib.import_module(replacement)
+            module = importlib.import_module(name)
         except ImportError as exc:
-            known = ", ".join(sorted(n for n, _ in pm.list_name_plugin())) or "none"
-            raise ArxelError(job_file, f"stages.{stage}", f"no plugin named '{replacement}' ({exc})",
+            raise ArxelError(job_file, f"stages.{stage}", f"no plugin named '{name}' ({exc})",
                              f"install it, or name a loaded plugin: {known}") from None
-        pm.register(plugin, name=replacement)
-    impls = hook.get_hookimpls()  # again: registering the replacement may have added one
-    others = [impl.plugin for impl in impls if impl.plugin is not plugin]
-    if len(others) == len(impls):
-        raise ArxelError(job_file, f"stages.{stage}", f"plugin '{replacement}' does not implement arxel_{stage}",
-                         f"name a plugin with an arxel_{stage} hookimpl (see `arxelctl plugins`)")
-    return pm.subset_hook_caller(f"arxel_{stage}", remove_plugins=others)
+        alone = pluggy.PluginManager(hookspecs.PROJECT)  # only this module, only this stage
+        alone.add_hookspecs(hookspecs)
+        alone.register(module, name=name)
+        if not getattr(alone.hook, hook_name).get_hookimpls():
+            raise ArxelError(job_file, f"stages.{stage}", f"plugin '{name}' does not implement {hook_name}",
+                             f"name a plugin with an {hook_name} hookimpl (see `arxelctl plugins`)")
+        chosen[stage] = (name, getattr(alone.hook, hook_name))
+    return chosen
 
 
 def describe(pm: pluggy.PluginManager) -> list[dict]:

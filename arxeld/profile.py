@@ -6,6 +6,7 @@ by file stem; any other profile is a path.
 
 from __future__ import annotations
 
+import math
 from importlib import resources
 from pathlib import Path
 from typing import Literal
@@ -31,8 +32,19 @@ class Nozzle(_Strict):
 
     @property
     def min_arxel_edge_mm(self) -> float:
-        """Smallest arxel a stroke can be printed in: the tip plus clearance from its neighbours."""
-        return self.tip_outer_diameter_mm + self.clearance_mm
+        """Smallest arxel edge s whose neighbours can stand a post beside it.
+
+        Two posts s apart clear each other only if s exceeds the hot end's reach at their
+        height, r + min(s, L)·tan θ. At θ ≥ 45° that needs s > r + L·tan θ; a narrower cone
+        allows s = r / (1 − tan θ) when that is within the cone length. Never below the tip
+        plus clearance.
+        """
+        r = self.tip_outer_diameter_mm / 2
+        t = math.tan(math.radians(self.cone_half_angle_deg))
+        reach = r + self.cone_length_mm * t
+        if t < 1 and r / (1 - t) <= self.cone_length_mm:
+            reach = r / (1 - t)
+        return round(max(reach, self.tip_outer_diameter_mm + self.clearance_mm), 6)
 
 
 class Filament(_Strict):
@@ -79,6 +91,14 @@ class Wire(_Strict):
     retract_min_travel_mm: float = Field(1.5, ge=0)
 
 
+class Motion(_Strict):
+    """Accelerations for the time estimate; defaults are stock Marlin's Configuration.h
+    (DEFAULT_ACCELERATION and DEFAULT_TRAVEL_ACCELERATION, 3000 mm/s²)."""
+
+    acceleration_mm_s2: float = Field(3000.0, gt=0)
+    travel_acceleration_mm_s2: float = Field(3000.0, gt=0)
+
+
 class Temperatures(_Strict):
     hotend_c: float = Field(ge=0, le=320)
     bed_c: float = Field(0, ge=0, le=150)
@@ -111,6 +131,7 @@ class Profile(_Strict):
     speeds_mm_s: StrokeSpeeds = StrokeSpeeds()
     flow_pct: StrokeFlows = StrokeFlows()
     wire: Wire = Wire()
+    motion: Motion = Motion()
     temperatures: Temperatures
     gcode: GcodeTemplates = GcodeTemplates()
     firmware: Firmware = Firmware()

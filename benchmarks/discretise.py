@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from arxeld.inside import inside_cells
+from arxeld.geometry.inside import inside_cells
 
 MESH = Path(__file__).resolve().parents[1] / "examples" / "meshes" / "metacarpal3.stl"
 

@@ -7,8 +7,8 @@ import trimesh
 
 from arxeld.grid import Grid
 from arxeld.hookspecs import hookimpl
-from arxeld.inside import inside_cells
-from arxeld.meshio import load_mesh, unit_warnings
+from arxeld.geometry.inside import inside_cells
+from arxeld.geometry.meshio import load_mesh, unit_warnings
 
 
 @hookimpl
@@ -22,7 +22,8 @@ def arxel_discretise(job):
     # Bodies by shared edges, so that stray loose faces count, as a CAD tool shows them.
     bodies = len(trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1))
     inside, how = inside_cells(mesh.triangles - origin, resolution, shape, closed)
-    grid = Grid(resolution_mm=resolution, origin_mm=origin, inside=inside)
+    grid = Grid(resolution_mm=resolution, origin_mm=origin, inside=inside, triangles=mesh.triangles - origin,
+                closed=closed)
     grid.info["mesh"] = {
         "path": str(mesh_path),
         "faces": int(len(mesh.faces)),

@@ -1,4 +1,15 @@
-"""Built-in subdivide stage: interesting areas become finer arxels, as a linear octree."""
+"""Built-in subdivide stage: interesting areas become finer arxels, as a linear octree.
+
+A base cell whose centre lies in a region is split into 8^level children whether its own
+centre is inside the mesh or not: a cell that crosses the surface is exactly where finer
+arxels pay. A child is kept only where its own centre is inside (the inside test at the
+child's level, over the box of the refined cells). Base cells that nothing stands on from
+below get *support* arxels under them, down to the bed, since spatial printing cannot start
+a stroke in mid-air; the job's ``supports: false`` turns them off.
+
+Rows are stable leaf ids (base cell, then child in x-fastest order); the print order is the
+solver's ``order`` field, not the row order.
+"""
 
 from __future__ import annotations
 
@@ -6,88 +17,137 @@ import math
 
 import numpy as np
 
+from arxeld.errors import ArxelError
+from arxeld.geometry.inside import inside_cells
+from arxeld.geometry.regions import region_mask
 from arxeld.grid import LEAF_FIELDS, Leaves
 from arxeld.hookspecs import hookimpl
-from arxeld.regions import region_mask
+
+SUPPORT = "support"
 
 
 def _child_offsets(level: int) -> np.ndarray:
-    """(8^level, 3) child offsets in print order: Y fastest, then X, then Z."""
+    """(8^level, 3) child offsets inside a base cell, x fastest."""
     s = 1 << level
-    dk, di, dj = np.meshgrid(np.arange(s), np.arange(s), np.arange(s), indexing="ij")
-    return np.stack([di.ravel(), dj.ravel(), dk.ravel()], axis=-1)
+    return np.stack(np.unravel_index(np.arange(s ** 3), (s, s, s), order="F"), axis=-1)
+
+
+def _below(occupied: np.ndarray, axis: int) -> np.ndarray:
+    """Cells that are empty but have an occupied cell somewhere above them along ``axis``."""
+    flipped = np.flip(occupied, axis=axis)
+    above = np.flip(np.logical_or.accumulate(flipped, axis=axis), axis=axis)
+    out = np.zeros_like(occupied)
+    sl_to = [slice(None)] * occupied.ndim
+    sl_from = [slice(None)] * occupied.ndim
+    sl_to[axis], sl_from[axis] = slice(0, -1), slice(1, None)
+    out[tuple(sl_to)] = above[tuple(sl_from)]
+    return out & ~occupied
+
+
+def _children_inside(grid, base_ijk: np.ndarray, level: int) -> np.ndarray:
+    """For base cells ``base_ijk`` refined to ``level``: (cells, 8^level) child centre inside."""
+    s = 1 << level
+    lo, hi = base_ijk.min(axis=0), base_ijk.max(axis=0) + 1
+    shape = tuple(int(v) for v in (hi - lo) * s)
+    res = grid.resolution_mm / s
+    inside, _ = inside_cells(grid.triangles - lo * grid.resolution_mm, res, shape, grid.closed)
+    ijk = (base_ijk - lo)[:, None, :] * s + _child_offsets(level)[None]
+    return inside[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
 
 
 @hookimpl
 def arxel_subdivide(job, grid):
     regions = job.job.regions
-    flat = np.flatnonzero(grid.inside)
-    centres = grid.base_centres(flat)
-    level = np.zeros(len(flat), dtype=np.int64)
-    owner = np.full(len(flat), -1, dtype=np.int64)
+    nx, ny, nz = grid.shape
+    all_centres = grid.base_centres()
+    flat_all = np.arange(grid.inside.size)
+    level_all = np.zeros(grid.inside.size, dtype=np.int64)
+    owner_all = np.full(grid.inside.size, -1, dtype=np.int64)
     for i, region in enumerate(regions):  # a loop over regions; each test is vectorised
-        hit = region_mask(region, i, job, grid, flat, centres)
-        take = hit & ((owner == -1) | (region.level > level))
-        level[take] = region.level
-        owner[take] = i
+        hit = region_mask(region, i, job, grid, flat_all, all_centres)
+        take = hit & ((owner_all == -1) | (region.level > level_all))
+        level_all[take] = region.level
+        owner_all[take] = i
 
     min_edge = job.profile.nozzle.min_arxel_edge_mm
     cap = max(0, int(math.floor(math.log2(grid.resolution_mm / min_edge) + 1e-9)))
-    capped = level > cap
     names = [r.name or f"region-{i}" for i, r in enumerate(regions)]
-    for i in np.unique(owner[capped]):
+    capped = level_all > cap
+    for i in np.unique(owner_all[capped]):
         r = regions[i]
         grid.warnings.append(
             f"region '{names[i]}' asks for level {r.level} (child edge "
             f"{grid.resolution_mm / 2 ** r.level:.3g} mm) but profile '{job.profile.name}' prints arxels of at "
             f"least {min_edge:.3g} mm: capped at level {cap}")
-    level = np.minimum(level, cap)
+    level_all = np.minimum(level_all, cap)
 
+    inside_flat = grid.inside.ravel()
+    # Level-0 cells are kept where their centre is inside; refined cells wherever a region is.
+    candidates = np.flatnonzero(inside_flat | (level_all > 0))
+    base_ijk_all = np.stack(np.unravel_index(candidates, grid.shape), axis=-1)
+    parts = []  # (base flat, level, index, is support)
+    est = int(np.sum(8 ** level_all[candidates]))
+    if est > job.limits.max_leaves:
+        raise ArxelError(job.path, "regions", f"subdivision would make up to {est:,} arxels, over the limit of "
+                         f"{job.limits.max_leaves:,}", "lower the regions' levels or sizes, or raise the limit")
+    for lv in np.unique(level_all[candidates]):  # at most MAX_LEVEL + 1 iterations
+        sel = candidates[level_all[candidates] == lv]
+        ijk = base_ijk_all[level_all[candidates] == lv]
+        s = 1 << int(lv)
+        offsets = _child_offsets(int(lv))
+        if lv == 0:
+            keep = inside_flat[sel][:, None]
+            prop = np.zeros_like(keep)
+        else:
+            keep = _children_inside(grid, ijk, int(lv))
+            # Children with no child below them inside their base cell get support children.
+            prop = _below(keep.reshape(-1, s, s, s), axis=1).reshape(keep.shape) if job.job.supports \
+                else np.zeros_like(keep)
+        cell, child = np.nonzero(keep | prop)
+        child_ijk = ijk[cell] * s + offsets[child]
+        index = np.ravel_multi_index(child_ijk.T, (nx * s, ny * s, nz * s))
+        parts.append((sel[cell], np.full(len(cell), lv), index, prop[cell, child]))
+
+    # Supports: empty base cells under any cell that holds leaves, down to the bed.
+    holds = np.zeros(grid.inside.size, dtype=bool)
+    for base, _, _, _ in parts:
+        holds[base] = True
+    holds = holds.reshape(grid.shape)
+    support = _below(holds, axis=2) if job.job.supports else np.zeros_like(holds)
+    sup_flat = np.flatnonzero(support)
+    sup_ijk = np.stack(np.unravel_index(sup_flat, grid.shape), axis=-1)
+    parts.append((sup_flat, np.zeros(len(sup_flat), np.int64), np.ravel_multi_index(sup_ijk.T, grid.shape),
+                  np.ones(len(sup_flat), dtype=bool)))
+
+    base, lvl, index, is_support = (np.concatenate(x) for x in zip(*parts))
+    rows = np.lexsort((index, lvl, base))  # stable ids: by base cell, then child
+    base, lvl, index, is_support = base[rows], lvl[rows], index[rows], is_support[rows]
+    region_names = names + ([SUPPORT] if is_support.any() else [])
+    region_of = np.where(is_support, len(names), owner_all[base])
     defaults = job.job.defaults
     default_material = defaults.material or job.profile.filament.material
     materials = [default_material] + sorted({r.material for r in regions if r.material} - {default_material})
-    # One row per region and a last one for arxels outside every region.
-    per_region = {
-        attr: np.array([getattr(r, attr) if getattr(r, attr) is not None else getattr(defaults, attr) for r in regions]
-                       + [getattr(defaults, attr)])
-        for attr in ("density", "opacity")
-    }
-    per_region["material"] = np.array([materials.index(r.material or default_material) for r in regions] + [0])
+    # One row per region, one for supports (no design targets) and a last one for the rest.
+    per_region = {attr: np.array([getattr(r, attr) if getattr(r, attr) is not None else getattr(defaults, attr)
+                                  for r in regions] + [0.0, getattr(defaults, attr)])
+                  for attr in ("density", "opacity")}
+    per_region["material"] = np.array([materials.index(r.material or default_material) for r in regions] + [0, 0])
+    lookup = np.where(is_support, len(regions), np.where(region_of >= 0, region_of, len(regions) + 1))
 
-    nx, ny, nz = grid.shape
-    base_ijk = np.stack(np.unravel_index(flat, grid.shape), axis=-1)
-    parts = []
-    for lv in np.unique(level):  # at most MAX_LEVEL + 1 iterations
-        sel = np.flatnonzero(level == lv)
-        offsets = _child_offsets(int(lv))
-        s = 1 << int(lv)
-        ijk = (base_ijk[sel, None, :] * s + offsets[None]).reshape(-1, 3)
-        n_child = len(offsets)
-        parent = np.repeat(sel, n_child)
-        child = np.tile(np.arange(n_child), len(sel))
-        index = np.ravel_multi_index(ijk.T, (nx * s, ny * s, nz * s))
-        parts.append((parent, child, np.full(len(parent), lv), index))
-    parent, child, lvl, index = (np.concatenate(x) for x in zip(*parts)) if parts else (np.zeros(0, np.int64),) * 4
-
-    # Print order of base cells: columns (Y) fastest, then rows (X), then floors (Z).
-    bi, bj, bk = base_ijk[parent].T if len(parent) else (np.zeros(0, np.int64),) * 3
-    order = np.lexsort((child, bj, bi, bk))
-    parent, lvl, index = parent[order], lvl[order], index[order]
-    region_of = owner[parent]
-    lookup = np.where(region_of >= 0, region_of, len(regions))
-
-    fields = {name: np.full(len(parent), fill, dtype=dt) for name, (dt, fill) in LEAF_FIELDS.items()}
-    fields["region"][:] = region_of
+    fields = {name: np.full(len(base), fill, dtype=dt) for name, (dt, fill) in LEAF_FIELDS.items()}
+    fields["region"][:] = np.where(region_of >= 0, region_of, -1)
     for name, table in per_region.items():
         fields[name][:] = table[lookup]
-    grid.leaves = Leaves(base=flat[parent].astype(np.int64), level=lvl.astype(np.int8),
-                         index=index.astype(np.int64), fields=fields)
-    grid.regions = names
+    grid.leaves = Leaves(base=base.astype(np.int64), level=lvl.astype(np.int8), index=index.astype(np.int64),
+                         fields=fields)
+    grid.regions = region_names
     grid.materials = materials
     grid.info["subdivide"] = {
         "level_cap": cap,
         "min_arxel_edge_mm": min_edge,
-        "capped_base_arxels": int(capped.sum()),
-        "base_arxels_by_region": {n: int((owner == i).sum()) for i, n in enumerate(names)},
+        "capped_base_arxels": int((capped & (inside_flat | (level_all > 0))).sum()),
+        "base_arxels_by_region": {n: int(((owner_all == i) & (inside_flat | (level_all > 0))).sum())
+                                  for i, n in enumerate(names)},
+        "support_arxels": int(is_support.sum()),
     }
     return grid

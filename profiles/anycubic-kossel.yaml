@@ -6,7 +6,10 @@
 #     no EMERGENCY_PARSER, PREHEAT_1 (PLA) 190 °C hotend / 60 °C bed,
 #     DEFAULT_NOMINAL_FILAMENT_DIA 1.75.
 #   rx_buffer_bytes: Marlin's AVR serial RX ring buffer default, 128 bytes.
-#   nozzle, speeds, flows, wire: Cura Wire Printing defaults (DESIGN.md), 0.4 mm nozzle.
+#   nozzle, speeds, flows, wire: Cura Wire Printing defaults (DESIGN.md), 0.4 mm nozzle, except
+#     strategy: knot. Cura's default, compensate, ends each UP stroke higher and dragged aside, off
+#     the post top that the arxel of the floor above stands on; under the nozzle model that post
+#     then hits the raised end, so stacked arxels print with knots instead.
 #   filament density: PLA, 1.24 g/cm³.
 name: anycubic-kossel
 description: Anycubic Kossel Pulley/Linear (Ø180 mm bed, 320 mm tall), Marlin at 115200 baud
@@ -23,7 +26,7 @@ machine: {kind: delta, build_radius_mm: 90.0, build_height_mm: 320.0}
 speeds_mm_s: {bottom: 5, up: 5, down: 5, flat: 5, travel: 100}
 flow_pct: {bottom: 100, up: 100, down: 100, flat: 100}
 wire:
-  strategy: compensate
+  strategy: knot
   line_width_mm: 0.4
   dwell_up_s: 0.0
   dwell_down_s: 0.0

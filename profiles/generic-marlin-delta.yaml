@@ -5,7 +5,10 @@
 #     DELTA_HEIGHT 250.00, BAUDRATE 250000, BUFSIZE 4, MAX_CMD_SIZE 96, no ADVANCED_OK,
 #     no EMERGENCY_PARSER, PREHEAT_1 (PLA) 180 °C hotend / 70 °C bed.
 #   rx_buffer_bytes: Marlin's AVR serial RX ring buffer default, 128 bytes.
-#   nozzle, speeds, flows, wire: Cura Wire Printing defaults (DESIGN.md), 0.4 mm nozzle.
+#   nozzle, speeds, flows, wire: Cura Wire Printing defaults (DESIGN.md), 0.4 mm nozzle, except
+#     strategy: knot. Cura's default, compensate, ends each UP stroke higher and dragged aside, off
+#     the post top that the arxel of the floor above stands on; under the nozzle model that post
+#     then hits the raised end, so stacked arxels print with knots instead.
 #   filament: 1.75 mm PLA, 1.24 g/cm³.
 name: generic-marlin-delta
 description: Marlin's generic delta example (Ø280 mm bed, 250 mm tall) at 250000 baud
@@ -22,7 +25,7 @@ machine: {kind: delta, build_radius_mm: 140.0, build_height_mm: 250.0}
 speeds_mm_s: {bottom: 5, up: 5, down: 5, flat: 5, travel: 100}
 flow_pct: {bottom: 100, up: 100, down: 100, flat: 100}
 wire:
-  strategy: compensate
+  strategy: knot
   line_width_mm: 0.4
   dwell_up_s: 0.0
   dwell_down_s: 0.0

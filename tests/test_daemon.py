@@ -91,12 +91,13 @@ def daemon(tmp_path):
 
 def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
     d = daemon()
-    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--wait", "--socket", d.sock)
+    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--no-print", "--socket", d.sock)
     assert result.returncode == 0, result.stderr
-    job = d.api("GET", "/jobs/1")
-    assert job["state"] == "done" and "nothing to print" in job["reason"]
+    job = d.wait(1, states=("ready", "failed", "done"))
+    assert job["state"] == "ready", job
     assert job["artifacts"] == ["grid.json", "report.json"]
-    assert job["report"]["arxels"]["by_level"] == {"0": 8, "1": 104, "2": 256}
+    assert (d.state / "jobs" / "1" / "print.gcode").is_file()  # the plan's G-code became the job's
+    assert job["report"]["audit"]["collisions"] == 0 and job["report"]["arxels"]["by_level"]["1"] > 0
     # The daemon works on uploaded copies under its own state directory.
     inputs = sorted(p.name for p in (d.state / "jobs" / "1" / "input").iterdir())
     assert inputs == ["f0-ulna.stl", "job.yaml"]
@@ -149,8 +150,8 @@ def test_kill_9_while_printing_leaves_the_job_interrupted(tmp_path, daemon):
         assert again.wait(waiting["id"], states=("printing",) + FINAL)["state"] == "printing"
         assert again.api("POST", f"/jobs/{waiting['id']}/cancel", {})["state"] == "cancelled"
         # The daemon still works after the crash.
-        second = again.api("POST", "/jobs", client.upload_for(EXAMPLES / "ulna" / "job.yaml"))
-        assert again.wait(second["id"])["state"] == "done"
+        second = again.api("POST", "/jobs", client.upload_for(EXAMPLES / "ulna" / "job.yaml") | {"print": False})
+        assert again.wait(second["id"], states=("ready",) + FINAL)["state"] == "ready"
     finally:
         mock.terminate()
         mock.wait(timeout=10)

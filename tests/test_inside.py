@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from arxeld.inside import inside_cells, winding_number
+from arxeld.geometry.inside import inside_cells, winding_number
 
 from conftest import MESHES
 

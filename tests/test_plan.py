@@ -15,7 +15,6 @@ def test_plan_ulna_example_writes_grid_and_report(tmp_path):
     out = tmp_path / "out"
     result = run_cli("plan", EXAMPLES / "ulna" / "job.yaml", "--out", out)
     assert result.returncode == 0, result.stderr
-    assert "skipped (no plugin yet): grammar, solve, budget, toolpath" in result.stdout
     report = json.loads((out / "report.json").read_text())
     grid = json.loads((out / "grid.json").read_text())
     jsonschema.validate(grid, gridjson.schema())
@@ -24,14 +23,14 @@ def test_plan_ulna_example_writes_grid_and_report(tmp_path):
     assert a["base_cells"] == np.prod(report["grid"]["shape"])
     assert 0 < a["base_inside"] < a["base_cells"]
     assert a["leaves"] == len(grid["arxels"]) == sum(a["by_level"].values())
-    assert set(a["by_level"]) == {"0", "1", "2"}
+    assert set(a["by_level"]) == {"0", "1"}
     assert report["grid"]["resolution_mm"] == 8.0
     assert report["mesh"] == report["mesh"] | {"watertight": False, "bodies": 6}
     assert set(report["stages"]) == {"discretise", "subdivide", "grammar", "solve", "budget", "toolpath"}
     assert report["stages"]["discretise"]["seconds"] >= 0
-    assert report["stages"]["toolpath"] == {"skipped": "no plugin implements arxel_toolpath"}
+    assert report["stages"]["toolpath"]["plugin"] == "arxeld.plugins.toolpath"
     assert isinstance(report["warnings"], list)
-    assert sorted(p.name for p in out.iterdir()) == ["grid.json", "report.json"]  # no placeholders
+    assert sorted(p.name for p in out.iterdir()) == ["grid.json", "print.gcode", "report.json"]
 
     # The extents after units and the 2/3 scale, and the origin at the scaled bounding-box minimum.
     raw = trimesh.load(MESHES / "ulna.stl")
@@ -43,15 +42,16 @@ def test_plan_ulna_example_writes_grid_and_report(tmp_path):
         assert arxel["size"] == 8.0 / 2 ** arxel["level"]
         v = np.array(arxel["vertices"])
         assert np.allclose(v.mean(axis=0), arxel["centre"]) and np.allclose(np.ptp(v, axis=0), arxel["size"])
-        if arxel["level"] == 2:
-            assert arxel["region"] == "radial-notch" and arxel["density"] == 0.8
+        if arxel["level"] == 1:
+            assert arxel["region"] in ("radial-notch", "support")
+            assert arxel["density"] == (0.8 if arxel["region"] == "radial-notch" else 0.0)
         if arxel["region"] is None:
             assert arxel["level"] == 0 and arxel["density"] == 0.3
 
 
 def test_wrong_units_warn_without_failing(tmp_path):
     job = tmp_path / "job.yaml"
-    job.write_text(f"mesh: {MESHES / 'metacarpal3.stl'}\nunits: mm\nresolution: 2\n")
+    job.write_text(f"mesh: {MESHES / 'metacarpal3.stl'}\nunits: mm\nresolution: 4\n")
     result = run_cli("plan", job, "--out", tmp_path / "out")
     assert result.returncode == 0, result.stderr
     assert "warning:" in result.stderr and "set units: m" in result.stderr

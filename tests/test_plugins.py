@@ -41,7 +41,8 @@ def test_job_replaces_a_builtin_stage(tmp_path):
     report = run(job, make_plugin_manager(entry_points=False), tmp_path / "out")
     assert report["stages"]["subdivide"]["plugin"] == "plugins_for_tests.flat_subdivide"
     assert report["flat_subdivide"] == {"called": True}
-    assert report["arxels"]["by_level"] == {"0": report["arxels"]["base_inside"]}
+    assert report["arxels"]["by_level"] == {"0": report["arxels"]["leaves"]}
+    assert report["arxels"]["leaves"] >= report["arxels"]["base_inside"]
     assert "subdivide" not in report  # the built-in did not run
     arxels = json.loads((tmp_path / "out" / "grid.json").read_text())["arxels"]
     assert {a["density"] for a in arxels} == {1.0}
@@ -50,7 +51,7 @@ def test_job_replaces_a_builtin_stage(tmp_path):
 def test_without_replacement_the_builtin_runs(tmp_path):
     report = run(_ulna_job(tmp_path), make_plugin_manager(entry_points=False), tmp_path / "out")
     assert report["stages"]["subdivide"]["plugin"] == "arxeld.plugins.subdivide"
-    assert report["arxels"]["by_level"]["2"] > 0
+    assert report["arxels"]["by_level"]["1"] > 0
 
 
 def test_unknown_or_unfit_replacement_is_a_clear_error(tmp_path):
@@ -64,8 +65,8 @@ def test_unknown_or_unfit_replacement_is_a_clear_error(tmp_path):
 def test_grammar_registration_hook_collects_from_plugins():
     from plugins_for_tests import flat_subdivide
 
-    grammars = collect_grammars(make_plugin_manager(entry_points=False, plugins=(flat_subdivide,)))
-    assert list(grammars) == ["test-grammar"] and len(grammars["test-grammar"]) == 6
+    grammars = collect_grammars(make_plugin_manager(entry_points=False, plugins=(flat_subdivide,)), 45.0)
+    assert sorted(grammars) == ["basic", "test-grammar"] and len(grammars["test-grammar"].shapes) == 24
 
 
 def test_entry_point_plugins_are_loaded_and_listed(tmp_path):

@@ -3,22 +3,31 @@
 import numpy as np
 import pytest
 import trimesh
+import yaml
 
 from arxeld.job import load_job
 from arxeld.pipeline import run
 from arxeld.pluginmanager import make_plugin_manager
+from arxeld.profile import builtin_path
 
 
 @pytest.fixture
 def cube_job(tmp_path):
-    """A 40 mm cube in cm (4 cm), R = 8 mm: 5 x 5 x 5 base cells, all inside."""
+    """A 40 mm cube in cm (4 cm), R = 8 mm: 5 x 5 x 5 base cells, all inside.
+
+    Its profile has a short, fine nozzle (0.4 mm tip, 1 mm cone: posts need 1.2 mm of room)
+    so that levels up to 2 are printable and subdivision itself is what is tested.
+    """
     cube = trimesh.creation.box(extents=(4.0, 4.0, 4.0))
     cube.apply_translation((10.0, 20.0, 30.0))  # file frame is not at the origin
     cube.export(tmp_path / "cube.stl")
+    profile = yaml.safe_load(builtin_path("generic-marlin-delta").read_text())
+    profile["nozzle"] = profile["nozzle"] | {"tip_outer_diameter_mm": 0.4, "cone_length_mm": 1.0, "clearance_mm": 0.5}
+    (tmp_path / "fine.yaml").write_text(yaml.safe_dump(profile))
 
     def make(regions: str, resolution: float = 8, extra: str = ""):
         p = tmp_path / "job.yaml"
-        p.write_text(f"mesh: cube.stl\nunits: cm\nresolution: {resolution}\nprofile: generic-marlin-delta\n"
+        p.write_text(f"mesh: cube.stl\nunits: cm\nresolution: {resolution}\nprofile: fine.yaml\n"
                      f"defaults: {{density: 0.25, opacity: 0.4}}\n{extra}regions:\n{regions}")
         return load_job(p)
 
@@ -26,15 +35,17 @@ def cube_job(tmp_path):
 
 
 def _plan(job, tmp_path):
+    """Plan up to subdivide: the later stages are skipped, their plugins unregistered."""
     pm = make_plugin_manager(entry_points=False)
-    report = run(job, pm, tmp_path / "out")
-    return report
+    for stage in ("grammar", "solve", "budget", "toolpath"):
+        pm.unregister(name=f"arxeld.plugins.{stage}")
+    return run(job, pm, tmp_path / "out")
 
 
 def _grid(job):
     pm = make_plugin_manager(entry_points=False)
-    grid = pm.hook.arxel_discretise(job=job)
-    return pm.hook.arxel_subdivide(job=job, grid=grid)
+    grid = pm.hook.arxel_discretise(job=job, progress=None)
+    return pm.hook.arxel_subdivide(job=job, grid=grid, progress=None)
 
 
 @pytest.mark.parametrize("level", [0, 1, 2])
@@ -79,13 +90,28 @@ def test_highest_level_wins_and_attributes_follow_the_region(cube_job):
 
 
 def test_level_is_capped_by_the_nozzle_and_the_report_says_so(cube_job, tmp_path):
-    # R = 8 mm and a 2 mm minimum arxel: level 3 (1 mm) is capped to level 2.
+    # R = 8 mm and posts that need 1.2 mm of room (0.2 mm tip radius + 1 mm cone at 45°):
+    # level 3 (1 mm) is capped to level 2 (2 mm).
     job = cube_job("  - name: tip\n    sphere: {center: [10, 20, 30], radius: 0.5}\n    level: 3\n")
     report = _plan(job, tmp_path)
     assert report["subdivide"]["level_cap"] == 2
+    assert report["subdivide"]["min_arxel_edge_mm"] == 1.2
     assert report["subdivide"]["capped_base_arxels"] == 1
     assert report["arxels"]["by_level"] == {"0": 124, "2": 64}
     assert any("capped at level 2" in w and "'tip'" in w for w in report["warnings"])
+
+
+def test_default_nozzle_caps_at_the_cone_reach(tmp_path):
+    # The stock 45° cone with a 1 mm tip and 3 mm length reaches 3.5 mm sideways: two posts
+    # closer than that stand in each other's cone, so R = 8 mm stops at level 1 (4 mm).
+    cube = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
+    cube.export(tmp_path / "c.stl")
+    job = tmp_path / "job.yaml"
+    job.write_text("mesh: c.stl\nresolution: 8\nregions:\n  - {name: all, box: {min: [-30, -30, -30], max: [30, 30, 30]}, "
+                   "level: 2}\n")
+    report = _plan(load_job(job), tmp_path)
+    assert report["subdivide"]["level_cap"] == 1 and report["subdivide"]["min_arxel_edge_mm"] == 3.5
+    assert any("capped at level 1" in w for w in report["warnings"])
 
 
 def test_spline_and_mesh_regions(cube_job, tmp_path):

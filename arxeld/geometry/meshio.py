@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .errors import ArxelError
+from ..errors import ArxelError
 
 
 def load_mesh(path: Path, mm_per_unit: float, key: str = "mesh", job_file: Path | None = None) -> trimesh.Trimesh:

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .grid import Grid
+from ..grid import Grid
 from .inside import inside_cells
-from .job import LoadedJob, Region
+from ..job import LoadedJob, Region
 from .meshio import load_mesh
 
 

@@ -1,0 +1,420 @@
+"""The printability solver: a banded constraint search over leaves in print order.
+
+Print order is floors (Z) outermost, then rows (X), then columns (Y), base cell by base
+cell; inside a subdivided arxel its children go in the same order. With the tip at height
+z, material above it can only belong to the base floor being printed, and the hot end
+reaches at most ``r + L·tan θ`` sideways, so a leaf's choice interacts only with the few
+earlier leaves of its own base floor within that reach (and with those right below it,
+which must support its first stroke). The search is therefore banded:
+
+* ``PairTables`` precomputes, per relation between two leaves (their levels and relative
+  offset, and whether one directly precedes the other), which (shape, rotation) of the
+  earlier leaf forbids which of the later one, supports it, or chains into it. Each is
+  computed once with numpy from the commanded strokes and the nozzle model, then every
+  solver step is a few bitmask lookups;
+* a dead end backjumps to the latest earlier leaf that constrains it (conflict-directed
+  backjumping with an explicit stack), so depth stays small and cost linear in leaves;
+* a leaf that cannot be placed is reported with the neighbour and stroke that stopped it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ArxelError
+from scipy.spatial import cKDTree
+
+from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves
+from .grammar import N_SHAPES, Grammar
+from .wire import commanded
+
+# Commanded strokes may leave their cube by the wire strategy's compensation: pad boxes.
+BOX_PAD_MM = 1.5
+
+
+@dataclass
+class Layout:
+    """Leaf geometry in integer units of the finest level present, and the print order."""
+
+    unit_mm: float  # edge of the finest arxel
+    origin: np.ndarray  # (n, 3) int64 leaf corner
+    width: np.ndarray  # (n,) int64 leaf edge
+    base_ijk: np.ndarray  # (n, 3) int64
+    order: np.ndarray  # (n,) int64: position of each leaf in print order
+    by_position: np.ndarray  # (n,) int64: leaf at each position
+
+    @classmethod
+    def of(cls, grid) -> "Layout":
+        leaves = grid.leaves
+        top = int(leaves.level.max()) if len(leaves) else 0
+        shift = top - leaves.level.astype(np.int64)
+        origin = grid.leaf_ijk() << shift[:, None]
+        width = np.ones(len(leaves), dtype=np.int64) << shift
+        base = origin >> top
+        child = (origin - (base << top)) // width[:, None]
+        by_position = np.lexsort((child[:, 1], child[:, 0], child[:, 2], base[:, 1], base[:, 0], base[:, 2]))
+        order = np.empty(len(leaves), dtype=np.int64)
+        order[by_position] = np.arange(len(leaves))
+        return cls(grid.resolution_mm / (1 << top), origin, width, base, order, by_position)
+
+
+def neighbour_pairs(layout: Layout, grid_shape: tuple[int, int, int], reach_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """All (earlier e, later c) leaf pairs that can interact, sorted by c's position.
+
+    A pair interacts when e's padded box comes within the nozzle's reach of c's sideways and
+    rises above c's bottom (a possible collision), or touches c's bottom from below (a
+    possible support). Vectorised over leaves, one pass per neighbouring base cell offset.
+    """
+    n = len(layout.order)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    nx, ny, nz = grid_shape
+    base_flat = np.ravel_multi_index(layout.base_ijk.T, grid_shape)
+    by_base = np.argsort(base_flat, kind="stable")
+    starts = np.searchsorted(base_flat[by_base], np.arange(nx * ny * nz + 1))
+    m = 1 + int(np.ceil((reach_mm + 2 * BOX_PAD_MM) / (layout.unit_mm * int(layout.width.max()))))
+    pad = BOX_PAD_MM / layout.unit_mm
+    reach = reach_mm / layout.unit_mm
+    lo, hi = layout.origin.astype(np.float64), (layout.origin + layout.width[:, None]).astype(np.float64)
+    es, cs = [], []
+    for dk in (-1, 0):
+        for di in range(-m, m + 1):
+            for dj in range(-m, m + 1):
+                nb = layout.base_ijk + np.array([di, dj, dk])
+                ok = np.all((nb >= 0) & (nb < np.array(grid_shape)), axis=1)
+                c_idx = np.flatnonzero(ok)
+                nbf = np.ravel_multi_index(nb[c_idx].T, grid_shape)
+                cnt = starts[nbf + 1] - starts[nbf]
+                c_rep = np.repeat(c_idx, cnt)
+                first = np.repeat(starts[nbf], cnt)
+                local = np.arange(len(c_rep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+                e_rep = by_base[first + local]
+                keep = layout.order[e_rep] < layout.order[c_rep]
+                e_rep, c_rep = e_rep[keep], c_rep[keep]
+                gap = np.maximum(0.0, np.maximum(lo[e_rep, :2] - pad - hi[c_rep, :2], lo[c_rep, :2] - hi[e_rep, :2] - pad))
+                near = np.hypot(gap[:, 0], gap[:, 1]) < reach
+                above = hi[e_rep, 2] + pad > lo[c_rep, 2]
+                below = (hi[e_rep, 2] == lo[c_rep, 2]) & np.all(gap == 0, axis=1)
+                keep = (near & above) | below
+                es.append(e_rep[keep]), cs.append(c_rep[keep])
+    e, c = np.concatenate(es), np.concatenate(cs)
+    srt = np.lexsort((-layout.order[e], layout.order[c]))
+    return e[srt], c[srt]
+
+
+class PairTables:
+    """Per-shape commanded samples per level, and the lazily built relation tables."""
+
+    def __init__(self, grammar: Grammar, wire, nozzle: Nozzle, unit_mm: float, widths):
+        self.nozzle = nozzle
+        self.unit_mm = unit_mm
+        # width (fine units) -> per sr: (Samples, entry, exit, strokes, first and last directions)
+        self.shapes: dict[int, list] = {}
+        for w in widths:
+            size = w * unit_mm
+            per = []
+            for sr in range(N_SHAPES):
+                pts = commanded(grammar.shapes[sr] * size, wire).points
+                pts = pts[merge_collinear(pts)]
+                smp = sample_moves(pts[:-1], pts[1:])
+                per.append((smp, pts[0], pts[-1], len(pts) - 1, unit(pts[1] - pts[0]), unit(pts[-1] - pts[-2])))
+            self.shapes[w] = per
+        self._tables: dict[tuple, tuple[list[int], list[int], list[int]]] = {}
+        self.self_ok = {w: self._self_ok(w) for w in widths}
+
+    def _self_ok(self, w: int) -> int:
+        """Bitmask of shapes that do not hit themselves at width ``w``."""
+        mask = 0
+        for sr, (smp, *_) in enumerate(self.shapes[w]):
+            ti, _ = hit_pairs(self.nozzle, smp, smp, attached=smp.move - 1, later_only=True)
+            if len(ti) == 0:
+                mask |= 1 << sr
+        return mask
+
+    def table(self, w_e: int, w_c: int, offset: tuple[int, int, int], previous: bool):
+        """(forbid, support, chain) rows for a relation: row ``sr_e`` is a bitmask over ``sr_c``."""
+        key = (w_e, w_c, offset, previous)
+        if key in self._tables:
+            return self._tables[key]
+        shift = np.asarray(offset, dtype=np.float64) * self.unit_mm
+        tip_pts, tip_sr, tip_first, tip_start, tip_end = _stack(self.shapes[w_c], 0.0, first=True)
+        q_pts, q_sr, q_last, _, _ = _stack(self.shapes[w_e], shift, first=False)
+        entries = np.array([s[1] for s in self.shapes[w_c]])
+        exits = np.array([s[2] for s in self.shapes[w_e]]) + shift
+        first_dir = np.array([s[4] for s in self.shapes[w_c]])
+        last_dir = np.array([s[5] for s in self.shapes[w_e]])
+        chained = chains(exits[:, None, :], last_dir[:, None, :], entries[None, :, :], first_dir[None, :, :]) \
+            if previous \
+            else np.zeros((N_SHAPES, N_SHAPES), bool)
+        # Move ids only serve the attachment exemption here: -2 tags e's last strand and the
+        # tips of c's first move, which stay attached to it where the two chain.
+        tips = Samples(tip_pts, np.zeros(len(tip_pts), np.int64), tip_start, tip_end)
+        printed = Samples(q_pts, np.where(q_last, -2, -3), q_pts, q_pts)
+        collide = np.zeros((N_SHAPES, N_SHAPES), bool)
+        if q_pts[:, 2].max() <= tip_pts[:, 2].min() + EPS_Z:  # all of e lies below c: support only
+            ti = qi = np.zeros(0, np.int64)
+        else:
+            ti, qi = hit_pairs(self.nozzle, tips, printed)
+        collide[q_sr[qi], tip_sr[ti]] = True
+        if chained.any() and len(ti):
+            attached_collide = np.zeros((N_SHAPES, N_SHAPES), bool)
+            ti, qi = hit_pairs(self.nozzle, tips, printed, attached=np.where(tip_first, -2, -1))
+            attached_collide[q_sr[qi], tip_sr[ti]] = True
+            collide = np.where(chained, attached_collide, collide)
+        # Support: c's entry within ρ of e's printed points, or chained from the previous leaf.
+        touch = np.zeros((N_SHAPES, N_SHAPES), bool)
+        near = cKDTree(q_pts).query_ball_point(entries, self.nozzle.joint_radius - 1e-9)
+        for sr_c, idx in enumerate(near):
+            if idx:
+                touch[np.unique(q_sr[idx]), sr_c] = True
+        tables = ([_mask(row) for row in collide], [_mask(row) for row in touch | chained],
+                  [_mask(row) for row in chained])
+        self._tables[key] = tables
+        return tables
+
+
+def _stack(per_shape: list, shift, first: bool):
+    """All shapes' samples of one width in one array: points, shape id, and a flag per point
+    (the shape's first move when ``first``, else its last move), with move starts and ends."""
+    pts, sr_of, flag, starts, ends = [], [], [], [], []
+    for sr, (smp, _, _, n_moves, _, _) in enumerate(per_shape):
+        pts.append(smp.points + shift)
+        sr_of.append(np.full(len(smp.points), sr))
+        flag.append(smp.move == (0 if first else n_moves - 1))
+        starts.append(smp.start + shift), ends.append(smp.end + shift)
+    return (np.concatenate(pts), np.concatenate(sr_of), np.concatenate(flag), np.concatenate(starts),
+            np.concatenate(ends))
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+def chains(exit_point, exit_dir, entry_point, entry_dir) -> np.ndarray:
+    """Whether a shape ending at ``exit_point`` (last stroke along ``exit_dir``) continues
+    into one starting at ``entry_point`` (first stroke along ``entry_dir``) without travel.
+
+    Not where the first stroke goes straight on: the two would print as one stroke, and
+    the shapes were proved clear as two (a knot at the end would lie on the joined stroke).
+    """
+    same_point = np.linalg.norm(exit_point - entry_point, axis=-1) < 1e-6
+    straight_on = np.einsum("...i,...i->...", exit_dir, entry_dir) > 1 - 1e-9
+    return same_point & ~straight_on
+
+
+def _or(rows: list[int]) -> int:
+    out = 0
+    for r in rows:
+        out |= r
+    return out
+
+
+def _mask(bools: np.ndarray) -> int:
+    return int(sum(1 << int(i) for i in np.flatnonzero(bools)))
+
+
+class Relations:
+    """A layout's neighbour pairs with their relation tables, read by the solver and the budget.
+
+    Pairs are sorted by the later leaf's print position (as ``neighbour_pairs`` returns them).
+    """
+
+    def __init__(self, layout: Layout, pairs: tuple[np.ndarray, np.ndarray], tables: PairTables):
+        e, c = pairs
+        n = len(layout.order)
+        self.e, self.c = e, c
+        rel = layout.origin[e] - layout.origin[c]
+        prev = np.full(n, -1, dtype=np.int64)
+        prev[layout.by_position[1:]] = layout.by_position[:-1]
+        keys = np.stack([layout.width[e], layout.width[c], rel[:, 0], rel[:, 1], rel[:, 2],
+                         (prev[c] == e).astype(np.int64)], axis=1)
+        uniq, key_of = np.unique(keys, axis=0, return_inverse=True) if len(keys) else (np.zeros((0, 6), np.int64),
+                                                                                         np.zeros(0, np.int64))
+        self.tables = tables
+        made = [tables.table(int(u[0]), int(u[1]), (int(u[2]), int(u[3]), int(u[4])), bool(u[5])) for u in uniq]
+        self.forbid = [t[0] for t in made]
+        self.support = [t[1] for t in made]
+        self.chain = [t[2] for t in made]
+        self.may_support = [_or(t[1]) for t in made]  # shapes of c that some shape of e carries
+        self.key = key_of.ravel()
+        self.on_bed = layout.origin[:, 2] == 0
+        self.self_ok = [tables.self_ok[int(w)] for w in layout.width]
+
+    def by_leaf(self, side: str) -> tuple[list[int], list[int], list[int]]:
+        """CSR lists of pairs grouped by leaf ``c`` (side 'c') or ``e``: (ptr, other leaf, key)."""
+        mine, other = (self.c, self.e) if side == "c" else (self.e, self.c)
+        srt = np.argsort(mine, kind="stable")
+        ptr = np.searchsorted(mine[srt], np.arange(len(self.on_bed) + 1))
+        return ptr.tolist(), other[srt].tolist(), self.key[srt].tolist()
+
+
+@dataclass
+class Solution:
+    shape_rotation: np.ndarray  # (n,) int64 sr per leaf
+    order: np.ndarray  # (n,) int64 print position per leaf
+    backtracks: int
+    max_depth: int
+
+
+class Unsolvable(Exception):
+    def __init__(self, leaf: int, why: str):
+        self.leaf = leaf
+        self.why = why
+        super().__init__(why)
+
+
+def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_class: np.ndarray,
+          fallback: list[list[int]], progress=None, max_backtracks: int | None = None,
+          stuck_after: int = 64) -> Solution:
+    """Assign a shape to every leaf in print order so that no leaf hits another or floats.
+
+    ``ranked[c]`` lists the candidate shapes of class ``c`` best fit first; ``leaf_class``
+    gives each leaf's class. Conflict-directed backjumping: a position that runs out of
+    candidates jumps to the latest position among those that excluded one of them (the
+    neighbours whose strokes forbid it, or the ones below that failed to carry it), and
+    hands its conflict set on. Raises Unsolvable naming the first leaf that could not be
+    placed, with the reason for its best candidate.
+
+    Best-fit shapes are dense and crowd their neighbours. When a dead end is not resolved
+    within ``stuck_after`` backjumps, the leaves from its earliest culprit to it give up
+    their design order for ``fallback`` (per class, the shapes that leave neighbours most
+    room first), and the search resumes from there: fidelity is spent only where printing needs it.
+    """
+    n = len(layout.order)
+    R = relations
+    ptr = np.searchsorted(layout.order[R.c], np.arange(n + 1)).tolist()
+    e_list, key_list = R.e.tolist(), R.key.tolist()
+    e_pos = layout.order[R.e].tolist()
+    forbid_t, support_t, chain_t, self_ok, on_bed = R.forbid, R.support, R.chain, R.self_ok, R.on_bed.tolist()
+    may_support = R.may_support
+    sr = [-1] * n
+    cursor = [0] * n
+    tried: list[list[int] | None] = [None] * n
+    conf: list[set[int] | None] = [None] * n
+    by_pos = layout.by_position.tolist()
+    classes = leaf_class.tolist()
+    backtracks = depth = max_seen = 0
+    limit = max_backtracks if max_backtracks is not None else 200 * n + 200_000
+    first_failure: tuple[int, str] | None = None
+    report_every = max(1, n // 200)
+    safe = [False] * n
+    stuck = 0
+    k = 0
+    while k < n:
+        leaf = by_pos[k]
+        if tried[k] is None:
+            pool = fallback if safe[leaf] else ranked
+            tried[k] = _candidates(pool[classes[leaf]], k, by_pos, sr, ptr, e_list, key_list, chain_t)
+            cursor[k] = 0
+            conf[k] = set()
+        forbidden, supp = 0, 0
+        for p in range(ptr[k], ptr[k + 1]):
+            se = sr[e_list[p]]
+            forbidden |= forbid_t[key_list[p]][se]
+            supp |= support_t[key_list[p]][se]
+        allowed = self_ok[leaf] & ~forbidden & (-1 if on_bed[leaf] else supp)
+        cands = tried[k]
+        chosen = -1
+        while cursor[k] < len(cands):
+            s = cands[cursor[k]]
+            cursor[k] += 1
+            if allowed >> s & 1:
+                chosen = s
+                break
+        if chosen >= 0:
+            sr[leaf] = chosen
+            k += 1
+            if k > max_seen:
+                max_seen = k
+                stuck = 0
+                if progress and k % report_every == 0:
+                    progress(k, n)
+            continue
+        # Dead end: collect who excluded the candidates, jump to the latest of them.
+        if first_failure is None:
+            first_failure = (leaf, _why(leaf, cands[0], self_ok[leaf], on_bed[leaf], ptr[k], ptr[k + 1], e_list,
+                                        key_list, sr, forbid_t, support_t))
+        every = 0
+        for s in cands:
+            every |= 1 << s
+        culprits = conf[k]
+        floating = 0 if on_bed[leaf] else every & ~supp
+        for p in range(ptr[k], ptr[k + 1]):
+            # A neighbour that forbids a candidate, or one that could have carried a candidate
+            # that nothing carried.
+            if forbid_t[key_list[p]][sr[e_list[p]]] & every or may_support[key_list[p]] & floating:
+                culprits.add(e_pos[p])
+        target = max(culprits, default=-1)
+        backtracks += 1
+        stuck += 1
+        if target < 0 or backtracks > limit:
+            raise Unsolvable(*first_failure)
+        band = range(min(culprits), k + 1)
+        if stuck > stuck_after and not all(safe[by_pos[j]] for j in band):
+            for j in band:
+                safe[by_pos[j]] = True
+            target = band.start
+            culprits = set()
+            stuck = 0
+            tried[target] = None
+        depth = max(depth, k - target)
+        culprits.discard(target)
+        if tried[target] is not None:
+            conf[target] |= culprits
+        for j in range(target + 1, k + 1):
+            sr[by_pos[j]] = -1
+            tried[j] = None
+            conf[j] = None
+        sr[by_pos[target]] = -1
+        k = target
+    return Solution(np.array(sr, dtype=np.int64), layout.order.copy(), backtracks, depth)
+
+
+def _candidates(ranked: list[int], k: int, by_pos, sr, ptr_l, e_list, key_list, chain_t) -> list[int]:
+    """The class's ranking, with shapes that chain from the previous leaf first in each configuration."""
+    if k == 0:
+        return ranked
+    prev = by_pos[k - 1]
+    chains = 0
+    for p in range(ptr_l[k], ptr_l[k + 1]):
+        if e_list[p] == prev:
+            chains |= chain_t[key_list[p]][sr[prev]]
+    if not chains:
+        return ranked
+    out, group = [], []
+    for s in ranked + [-1]:
+        if group and (s < 0 or s // 4 != group[0] // 4):
+            out += [g for g in group if chains >> g & 1] + [g for g in group if not chains >> g & 1]
+            group = []
+        if s >= 0:
+            group.append(s)
+    return out
+
+
+def _why(leaf, s, self_ok, on_bed, p0, p1, e_list, key_list, sr, forbid_t, support_t) -> str:
+    """Why candidate ``s`` (the best fit) of ``leaf`` is not allowed: itself, a neighbour, or no support."""
+    shape = f"shape {s // 4} rotation {90 * (s % 4)}"
+    if not self_ok >> s & 1:
+        return f"its best fit, {shape}, hits its own strokes at this size, and no other candidate fits either"
+    for p in range(p0, p1):
+        if forbid_t[key_list[p]][sr[e_list[p]]] >> s & 1:
+            return (f"its best fit, {shape}, would bring the nozzle into leaf {e_list[p]} printed before it "
+                    f"(shape {sr[e_list[p]] // 4} rotation {90 * (sr[e_list[p]] % 4)}), and no other candidate fits "
+                    "either")
+    if not on_bed:
+        return f"its best fit, {shape}, would start in mid-air (nothing printed below carries it), and no other " \
+               "candidate fits either"
+    return "no candidate shape fits"
+
+
+def unsolvable_error(job_file, grid, leaf: int, why: str) -> ArxelError:
+    """The one-line error for a leaf that cannot be placed."""
+    centre = grid.leaf_centres()[leaf]
+    level = int(grid.leaves.level[leaf])
+    size = grid.resolution_mm / 2 ** level
+    return ArxelError(job_file, "solve", f"arxel {int(grid.leaves.index[leaf])} (level {level}, {size:g} mm, centre "
+                      f"[{centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}] mm) cannot be placed: {why}",
+                      "use a coarser base resolution, a smaller level or region there, or a profile whose cone "
+                      "(cone_half_angle_deg, tip_outer_diameter_mm, cone_length_mm) reaches less far")

@@ -1,0 +1,96 @@
+"""Built-in grammar stage: registers the basic grammar and ranks each leaf's candidate shapes.
+
+Each leaf's candidates are the job's configurations × rotations, ranked by how well a
+configuration's relative density and opacity match the leaf's targets (rotations do not
+change either, so they follow in the job's order). A leaf with finer arxels standing on it,
+and every support arxel, ranks first the configurations that print material where the
+children's corner posts land. A second ranking, unrotated and sparsest first (with the
+same carrying rule), is what the solver falls back to where best fits crowd each other
+out. The best fit becomes the leaf's designed shape; the solver may move down the ranking
+where the best fit cannot be printed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from arxeld.design.grammar import BASIC, ROTATIONS, on_path
+from arxeld.errors import ArxelError
+from arxeld.hookspecs import hookimpl
+
+# Where the A corners of the four children standing on an arxel fall, on its top face.
+CHILD_CORNERS = np.array([[0, 0, 1], [0.5, 0, 1], [0, 0.5, 1], [0.5, 0.5, 1]], dtype=np.float64)
+
+
+@hookimpl
+def arxel_register_grammars(register):
+    register("basic", BASIC)
+
+
+def _carries(config: np.ndarray) -> bool:
+    """Whether the configuration prints material at every child's A corner on its top face."""
+    return all(on_path(p, config) for p in CHILD_CORNERS)
+
+
+@hookimpl
+def arxel_grammar(job, grid, grammars):
+    spec = job.job.grammar
+    if spec.name not in grammars:
+        raise ArxelError(job.path, "grammar.name", f"no grammar named '{spec.name}'",
+                         "use one of: " + ", ".join(sorted(grammars)))
+    grammar = grammars[spec.name]
+    leaves = grid.leaves
+    configs = list(dict.fromkeys(spec.configurations))
+    rotations = [ROTATIONS.index(r) for r in dict.fromkeys(spec.rotations)]
+    carries = np.array([_carries(c) for c in grammar.configurations])
+    support = grid.regions.index("support") if "support" in grid.regions else -2
+    needs = (leaves.fields["region"] == support) | _has_finer_above(grid)
+    keys = np.stack([leaves.fields["density"].astype(np.float64), leaves.fields["opacity"].astype(np.float64),
+                     needs.astype(np.float64)], axis=1)
+    classes, leaf_class = np.unique(keys, axis=0, return_inverse=True)
+    ranked, fallback = [], []
+    for density, opacity, need in classes:
+        misfit = {c: abs(grammar.density[4 * c] - density) + abs(grammar.opacity[4 * c] - opacity) for c in configs}
+        by_fit = sorted(configs, key=lambda c: (need and not carries[c], misfit[c], c))
+        by_room = sorted(configs, key=lambda c: (need and not carries[c], grammar.length[4 * c], c))
+        ranked.append([4 * c + r for c in by_fit for r in rotations])
+        # Unrotated first: unrotated shapes keep to their own corner and faces (see BASIC).
+        fallback.append([4 * c + r for r in rotations for c in by_room])
+    grid.grammar = grammar
+    grid.ranked = ranked
+    grid.fallback = fallback
+    grid.leaf_class = leaf_class.ravel()
+    best = np.array([r[0] for r in ranked])[grid.leaf_class]
+    leaves.fields["shape"][:] = best // 4
+    leaves.fields["rotation"][:] = 90 * (best % 4)
+    grid.info["grammar"] = {"name": spec.name, "classes": len(ranked),
+                            "carrying_finer": int(needs.sum())}
+    return grid
+
+
+def _has_finer_above(grid) -> np.ndarray:
+    """Leaves whose top face carries a finer leaf (same base column, the floor above)."""
+    leaves = grid.leaves
+    level = leaves.level.astype(np.int64)
+    top = int(level.max()) if len(level) else 0
+    ijk = grid.leaf_ijk() << (top - level)[:, None]
+    width = np.ones(len(level), np.int64) << (top - level)
+    # A finer leaf's base cell column: flag the leaf directly below that finer leaf's origin.
+    fine = np.flatnonzero(width < width.max()) if len(width) else np.zeros(0, np.int64)
+    out = np.zeros(len(level), dtype=bool)
+    if len(fine) == 0:
+        return out
+    # Map each fine-unit cell to the leaf covering it via a dictionary of leaf origins per width.
+    cover = {}
+    for w in np.unique(width):
+        sel = np.flatnonzero(width == w)
+        cover[int(w)] = dict(zip(map(tuple, ijk[sel].tolist()), sel.tolist()))
+    probe = ijk[fine] - np.array([0, 0, 1])
+    for (x, y, z), f in zip(probe.tolist(), fine.tolist()):
+        for w, table in cover.items():
+            key = (x - x % w, y - y % w, z - z % w)
+            hit = table.get(key)
+            if hit is not None and w > width[f]:
+                out[hit] = True
+                break
+    return out

@@ -1,0 +1,48 @@
+"""Built-in toolpath stage: G-code into ``print.gcode``, audited, with estimates and exports."""
+
+from __future__ import annotations
+
+from arxeld import facts
+from arxeld.design.budget import mass_g
+from arxeld.design.toolpath import build, check_volume, gcode
+from arxeld.errors import ArxelError
+from arxeld.gcode.audit import audit
+from arxeld.gcode.estimate import print_seconds
+from arxeld.hookspecs import hookimpl
+
+
+@hookimpl
+def arxel_toolpath(job, grid, out_dir):
+    if not job.job.output.gcode:
+        return grid
+    if len(grid.leaves) == 0:
+        grid.warnings.append("no arxel lies inside the mesh: nothing to print, no G-code written")
+        return grid
+    profile = job.profile
+    tp = build(grid, profile)
+    check_volume(tp, profile, job.path, job.job.scale)
+    text = gcode(tp, grid, profile)
+    too_long = [i for i, line in enumerate(text.splitlines(), 1)
+                if len(line.split(";", 1)[0].strip()) + 20 > profile.firmware.max_cmd_size]
+    if too_long:
+        raise ArxelError(job.path, "profile", f"G-code line {too_long[0]} is longer than the firmware takes",
+                         "raise firmware.max_cmd_size in the profile if the firmware allows it")
+    path = out_dir / facts.PRINT_GCODE
+    tmp = path.with_suffix(".gcode.tmp")
+    tmp.write_text(text, encoding="ascii")
+    tmp.replace(path)
+    replayed, findings = audit(text, profile)
+    counts = {"collisions": sum(f.kind == "collision" for f in findings),
+              "floating": sum(f.kind == "floating" for f in findings),
+              "outside": sum(f.kind == "outside" for f in findings)}
+    grid.info["audit"] = counts | {"first": [f"line {f.line}: {f.kind}: {f.detail}" for f in findings[:5]]}
+    grid.info["estimate"] = {"print_s": round(print_seconds(replayed, profile), 1),
+                             "filament_mm": round(replayed.extruded_mm, 3),
+                             "mass_g": round(mass_g(profile, replayed.extruded_mm), 3)}
+    grid.info["path"] = {"printed_mm": round(replayed.printed_mm, 3), "travel_mm": round(replayed.travel_mm, 3),
+                         "retracts": replayed.retracts, "gcode_lines": text.count("\n")}
+    if findings:
+        first = findings[0]
+        raise ArxelError(path, f"line {first.line}", f"the audit found {len(findings)} problem(s), first: {first.kind}: "
+                         f"{first.detail}", "report this as a planner bug; see report.json audit.first")
+    return grid
