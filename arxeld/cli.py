@@ -23,6 +23,8 @@ app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False, add_comp
                   help="arxeld client: plan arxel grids, inspect plugins and profiles, stream G-code.")
 profiles_app = typer.Typer(no_args_is_help=True, help="List, show and validate printer profiles.")
 app.add_typer(profiles_app, name="profiles")
+grammar_app = typer.Typer(no_args_is_help=True, help="Inspect the registered shape grammars.")
+app.add_typer(grammar_app, name="grammar")
 out = Console(soft_wrap=True)
 err = Console(stderr=True, soft_wrap=True)
 
@@ -31,7 +33,7 @@ err = Console(stderr=True, soft_wrap=True)
 def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
          out_dir: Path = typer.Option(None, "--out", "-o", help="output folder [default: out/ beside the job]"),
          no_entry_points: bool = typer.Option(False, "--no-entry-points", help="load only built-in plugins")) -> None:
-    """Run the pipeline offline (no daemon, no printer) and write grid.json and report.json."""
+    """Run the pipeline offline (no daemon, no printer): grid.json, report.json, print.gcode."""
     from .pipeline import run
 
     job = load_job(job_file)
@@ -48,8 +50,84 @@ def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
     skipped = [s for s, v in report["stages"].items() if "skipped" in v]
     out.print(f"planned {a.get('base_inside', 0)} of {a.get('base_cells', 0)} base cells into "
               f"{a.get('leaves', 0)} arxels {a.get('by_level', {})} -> {out_dir}", highlight=False)
+    for line in _summary(report):
+        out.print(line, highlight=False)
     if skipped:
         out.print(f"skipped (no plugin yet): {', '.join(skipped)}", highlight=False)
+
+
+def _summary(report: dict) -> list[str]:
+    """The plan's figures, one line each: solve, material and budget, estimate and audit."""
+    lines = []
+    if "solve" in report:
+        s = report["solve"]
+        lines.append(f"solve: fidelity {s['fidelity']:.1%} ({s['kept_best_fit']} of {s['designed_leaves']} designed "
+                     f"arxels kept their best fit), {s['backtracks']} backtracks, depth {s['max_depth']}")
+    if "material" in report:
+        m, b = report["material"], report.get("budget", {})
+        limit = (f", limit {b['limit_filament_mm'] / 1000:.3f} m" if "limit_filament_mm" in b else "") + \
+                (f", limit {b['limit_mass_g']:g} g" if "limit_mass_g" in b else "")
+        lines.append(f"material: {m['path_mm'] / 1000:.3f} m of path, {m['filament_mm'] / 1000:.3f} m of filament, "
+                     f"{m['mass_g']:.2f} g{limit}, {b.get('swaps', 0)} budget swaps")
+    if "estimate" in report:
+        e, a = report["estimate"], report["audit"]
+        minutes = e["print_s"] / 60
+        audit = "audit clean" if not (a["collisions"] or a["floating"] or a["outside"]) else "AUDIT FAILED"
+        lines.append(f"estimate: {int(minutes // 60)} h {minutes % 60:.0f} min, {e['filament_mm'] / 1000:.3f} m of "
+                     f"filament, {e['mass_g']:.2f} g; {audit}")
+    return lines
+
+
+@app.command()
+def audit(gcode: Path = typer.Argument(..., help="the G-code file to check"),
+          profile: str = typer.Option("generic-marlin-delta", "--profile", help="printer profile: nozzle, build volume"),
+          as_json: bool = typer.Option(False, "--json", help="print the findings as JSON")) -> None:
+    """Replay G-code against the nozzle model: collisions, floating strokes, positions outside
+    the build volume, each with its line number. Exit 0 only when clean."""
+    import json
+
+    from .gcode.audit import audit as run_audit
+
+    if not gcode.is_file():
+        raise ArxelError(gcode, None, "file not found", "check the path of the G-code file")
+    prof = load_profile(profile, base_dir=Path.cwd(), key="--profile")
+    try:
+        text = gcode.read_text(encoding="ascii")
+    except UnicodeDecodeError as exc:
+        raise ArxelError(gcode, f"byte {exc.start}", "not ASCII G-code", "export the G-code as plain ASCII") from None
+    replayed, findings = run_audit(text, prof)
+    if as_json:
+        out.print_json(data={"file": str(gcode), "profile": prof.name, "clean": not findings,
+                             "findings": [{"kind": f.kind, "line": f.line, "detail": f.detail} for f in findings],
+                             "printed_mm": round(replayed.printed_mm, 3), "travel_mm": round(replayed.travel_mm, 3)})
+    else:
+        for f in findings:
+            out.print(f"{gcode}:{f.line}: {f.kind}: {f.detail}", highlight=False)
+        out.print(f"{gcode}: {len(findings)} problem(s) ({sum(f.kind == 'collision' for f in findings)} collisions, "
+                  f"{sum(f.kind == 'floating' for f in findings)} floating, {sum(f.kind == 'outside' for f in findings)} "
+                  f"outside); {replayed.printed_mm:.0f} mm printed, {replayed.travel_mm:.0f} mm travel", highlight=False)
+    if findings:
+        raise typer.Exit(1)
+
+
+@grammar_app.command("list")
+def grammar_list(as_json: bool = typer.Option(False, "--json", help="print JSON"),
+                 cone: float = typer.Option(45.0, "--cone", help="cone half-angle the grammars are checked against"),
+                 no_entry_points: bool = typer.Option(False, "--no-entry-points", help="load only built-in plugins")) -> None:
+    """List registered grammars and, per configuration, its length, density, opacity, entry and exit."""
+    from .pipeline import collect_grammars
+
+    grammars = collect_grammars(make_plugin_manager(entry_points=not no_entry_points), cone)
+    rows = {name: g.describe() for name, g in sorted(grammars.items())}
+    if as_json:
+        out.print_json(data=rows)
+        return
+    for name, configs in rows.items():
+        table = Table("config", "length/edge", "density", "opacity", "entry", "exit", "strokes", title=f"grammar {name}")
+        for c in configs:
+            table.add_row(str(c["configuration"]), f"{c['length_per_edge']:.3f}", f"{c['density']:.3f}",
+                          f"{c['opacity']:.3f}", str(c["entry"]), str(c["exit"]), " ".join(c["strokes"]))
+        out.print(table)
 
 
 @app.command()

@@ -13,16 +13,52 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Per-leaf fields and their "unset" value; later stages fill shape, rotation and order.
-LEAF_FIELDS: dict[str, tuple[type, float]] = {
-    "density": (np.float32, 0.0),
-    "opacity": (np.float32, 0.0),
-    "region": (np.int16, -1),
-    "material": (np.int16, -1),
-    "shape": (np.int8, -1),
-    "rotation": (np.int16, -1),
-    "order": (np.int64, -1),
-}
+@dataclass(frozen=True)
+class LeafField:
+    """A named per-leaf array: its dtype, its "unset" value, and how grid.json shows it.
+
+    ``names`` is the Grid attribute (``regions``, ``materials``) whose strings the field's
+    integers index; ``schema`` is the field's JSON Schema in grid.json (null stands for the
+    unset value).
+    """
+
+    name: str
+    dtype: type
+    fill: float
+    schema: dict
+    names: str | None = None
+
+
+# The open registry of per-leaf fields: grid.json, grid.npz and the published schema are
+# written from it, so a plugin adds a field with register_leaf_field and nothing else.
+LEAF_FIELDS: dict[str, LeafField] = {}
+
+
+def register_leaf_field(f: LeafField) -> None:
+    if f.name in LEAF_FIELDS and LEAF_FIELDS[f.name] != f:
+        raise ValueError(f"leaf field '{f.name}' is registered twice, differently")
+    LEAF_FIELDS[f.name] = f
+
+
+for _f in (
+    LeafField("region", np.int16, -1, {"type": ["string", "null"]}, names="regions"),
+    LeafField("density", np.float32, 0.0, {"type": "number", "minimum": 0, "maximum": 1}),
+    LeafField("opacity", np.float32, 0.0, {"type": "number", "minimum": 0, "maximum": 1}),
+    LeafField("material", np.int16, -1, {"type": ["string", "null"]}, names="materials"),
+    LeafField("shape", np.int8, -1, {"type": ["integer", "null"], "minimum": 0, "maximum": 5,
+                                     "description": "grammar configuration; null until the grammar stage runs"}),
+    LeafField("rotation", np.int16, -1, {"type": ["integer", "null"], "enum": [0, 90, 180, 270, None],
+                                         "description": "degrees about Z; null until the grammar stage runs"}),
+    LeafField("order", np.int64, -1, {"type": ["integer", "null"], "minimum": 0,
+                                      "description": "print position; null until the solve stage runs"}),
+):
+    register_leaf_field(_f)
+
+
+def new_fields(n: int) -> dict[str, np.ndarray]:
+    """Every registered field for ``n`` leaves, at its unset value."""
+    return {f.name: np.full(n, f.fill, dtype=f.dtype) for f in LEAF_FIELDS.values()}
+
 
 # The 8 corners of a unit cube, in the order x fastest, then y, then z.
 UNIT_CORNERS = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=np.float64)

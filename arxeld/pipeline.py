@@ -12,8 +12,8 @@ import pluggy
 
 from .errors import ArxelError
 from .design.grammar import validate as validate_grammar
-from .facts import GRID_JSON, REPORT_JSON, STAGES
-from .gridjson import write_grid_json
+from .facts import GRID_JSON, GRID_NPZ, REPORT_JSON, STAGES
+from .gridjson import write_grid_json, write_grid_npz
 from .job import LoadedJob
 from .pluginmanager import resolve_stages
 
@@ -78,6 +78,7 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
     if job.job.output.grid_json and grid is not None and grid.leaves is not None:
         on_chunk = (lambda done, total: progress(GRID_JSON, len(STAGES) + done / total, steps)) if progress else None
         write_grid_json(grid, out_dir / GRID_JSON, progress=on_chunk)
+        write_grid_npz(grid, out_dir / GRID_NPZ)
     if job.job.output.report_json:
         _write_json(out_dir / REPORT_JSON, report)
     return report

@@ -20,7 +20,7 @@ import numpy as np
 from arxeld.errors import ArxelError
 from arxeld.geometry.inside import inside_cells
 from arxeld.geometry.regions import region_mask
-from arxeld.grid import LEAF_FIELDS, Leaves
+from arxeld.grid import Leaves, new_fields
 from arxeld.hookspecs import hookimpl
 
 SUPPORT = "support"
@@ -134,7 +134,7 @@ def arxel_subdivide(job, grid):
     per_region["material"] = np.array([materials.index(r.material or default_material) for r in regions] + [0, 0])
     lookup = np.where(is_support, len(regions), np.where(region_of >= 0, region_of, len(regions) + 1))
 
-    fields = {name: np.full(len(base), fill, dtype=dt) for name, (dt, fill) in LEAF_FIELDS.items()}
+    fields = new_fields(len(base))
     fields["region"][:] = np.where(region_of >= 0, region_of, -1)
     for name, table in per_region.items():
         fields[name][:] = table[lookup]

@@ -3,7 +3,7 @@ and every cell under an inside cell filled too, so that everything stands on the
 
 import numpy as np
 
-from arxeld.grid import LEAF_FIELDS, Leaves
+from arxeld.grid import Leaves, new_fields
 from arxeld.hookspecs import hookimpl
 
 
@@ -11,7 +11,7 @@ from arxeld.hookspecs import hookimpl
 def arxel_subdivide(job, grid):
     under = np.flip(np.logical_or.accumulate(np.flip(grid.inside, axis=2), axis=2), axis=2)
     flat = np.flatnonzero(under)
-    fields = {name: np.full(len(flat), fill, dtype=dt) for name, (dt, fill) in LEAF_FIELDS.items()}
+    fields = new_fields(len(flat))
     fields["density"][:] = 1.0
     grid.leaves = Leaves(base=flat, level=np.zeros(len(flat), np.int8), index=flat, fields=fields)
     grid.info["flat_subdivide"] = {"called": True}
