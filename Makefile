@@ -16,8 +16,10 @@ install: $(BIN)/python
 install-test: $(BIN)/python
 	$(BIN)/pip install -q -e '.[test]'
 
-demo: install
+demo: $(BIN)/python
+	$(BIN)/pip install -q -e '.[preview]'
 	$(BIN)/arxelctl plan examples/ulna/job.yaml --out out/
+	$(BIN)/arxelctl audit out/print.gcode --profile anycubic-kossel
 
 # pytest exits 5 when it collects nothing: that is a failure here, not a pass.
 test: install-test

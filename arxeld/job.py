@@ -127,7 +127,8 @@ class Output(_Strict):
     grid_json: bool = True
     report_json: bool = True
     gcode: bool = True
-    preview: bool = False
+    obj: bool = True  # toolpath.obj and arxels.obj beside the G-code
+    preview: bool = False  # preview.png; needs matplotlib (pip install 'arxeld[preview]')
 
 
 # Replacement plugins per stage, by plugin name (or, outside the daemon, importable module):

@@ -1,9 +1,11 @@
-"""Built-in toolpath stage: G-code into ``print.gcode``, audited, with estimates and exports."""
+"""Built-in toolpath stage: G-code into ``print.gcode``, audited, with estimates, OBJ exports
+and a preview."""
 
 from __future__ import annotations
 
 from arxeld import facts
 from arxeld.design.budget import mass_g
+from arxeld.design.exports import write_arxels_obj, write_preview, write_toolpath_obj
 from arxeld.design.toolpath import build, check_volume, gcode
 from arxeld.errors import ArxelError
 from arxeld.gcode.audit import audit
@@ -31,6 +33,12 @@ def arxel_toolpath(job, grid, out_dir):
     tmp = path.with_suffix(".gcode.tmp")
     tmp.write_text(text, encoding="ascii")
     tmp.replace(path)
+    out = job.job.output
+    if out.obj:
+        write_toolpath_obj(tp, grid, out_dir / facts.TOOLPATH_OBJ)
+        write_arxels_obj(tp, grid, out_dir / facts.ARXELS_OBJ)
+    if out.preview:
+        write_preview(tp, grid, out_dir / facts.PREVIEW_PNG, job.path)
     replayed, findings = audit(text, profile)
     counts = {"collisions": sum(f.kind == "collision" for f in findings),
               "floating": sum(f.kind == "floating" for f in findings),

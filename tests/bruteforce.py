@@ -139,6 +139,8 @@ def merge(moves: list[Move]) -> list[Move]:
     """Join consecutive moves that go on in the same direction with the same printing state."""
     out: list[Move] = []
     for m in moves:
+        if np.linalg.norm(np.asarray(m.end, float) - np.asarray(m.start, float)) < 1e-12:
+            continue  # a move that goes nowhere moves the nozzle nowhere
         if out:
             last = out[-1]
             a = last.end - last.start

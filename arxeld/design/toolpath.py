@@ -33,6 +33,7 @@ class Toolpath:
     retract_before: np.ndarray  # (m,) bool: a travel that retracts first
     prime_after: np.ndarray  # (m,) bool: the end of that travel, which primes again
     start: np.ndarray  # (3,) where the first move starts
+    offset: np.ndarray  # (3,) grid frame to printer frame
 
 
 def build(grid, profile) -> Toolpath:
@@ -82,10 +83,10 @@ def build(grid, profile) -> Toolpath:
     if not pts:
         none = np.zeros(0, bool)
         return Toolpath(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), none,
-                        np.zeros(0, np.int64), none, none, np.zeros(3))
+                        np.zeros(0, np.int64), none, none, np.zeros(3), offset)
     return Toolpath(np.concatenate(pts), np.concatenate(kind), np.concatenate(flow), np.concatenate(speed),
                     np.concatenate(retract), np.concatenate(leaf_at), np.concatenate(pre), np.concatenate(post),
-                    np.concatenate(pts)[0].copy())
+                    np.concatenate(pts)[0].copy(), offset)
 
 
 def check_volume(tp: Toolpath, profile, job_file, scale: float) -> None:

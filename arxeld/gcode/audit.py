@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry.nozzle import EPS_Z, Nozzle, hit_pairs, merge_collinear, sample_moves
+from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves
 
 _WORD = re.compile(r"([A-Z])([-+]?\d*\.?\d+)")
 
@@ -35,57 +35,47 @@ class Replay:
 
 
 def replay(text: str) -> Replay:
-    pos = np.zeros(3)
-    e = 0.0
-    f = 0.0
+    """Positions, printing state, line numbers and feeds of every motion command."""
+    x = y = z = e = f = 0.0
     absolute, e_absolute = True, True
-    points, extruding, lines, feeds = [pos.copy()], [], [], []
-    extruded = 0.0
+    points, extruding, lines, feeds = [(0.0, 0.0, 0.0)], [], [], []
+    extruded = dwell = 0.0
     retracts = 0
-    dwell = 0.0
     for n, raw in enumerate(text.splitlines(), 1):
         code = raw.split(";", 1)[0].strip().upper()
         if not code:
             continue
         head, _, rest = code.partition(" ")
-        words = {k: float(v) for k, v in _WORD.findall(rest)}
+        words = dict(_WORD.findall(rest))
         if head in ("G0", "G1", "G00", "G01"):
-            new = pos.copy()
-            for i, k in enumerate("XYZ"):
-                if k in words:
-                    new[i] = words[k] if absolute else pos[i] + words[k]
-            f = words.get("F", f * 60) / 60 if "F" in words else f
+            nx, ny, nz = (float(words[k]) + (0.0 if absolute else v) if k in words else v
+                          for k, v in (("X", x), ("Y", y), ("Z", z)))
+            if "F" in words:
+                f = float(words["F"]) / 60
             de = 0.0
             if "E" in words:
-                de = words["E"] - e if e_absolute else words["E"]
-                e = words["E"] if e_absolute else e + words["E"]
-            if np.allclose(new, pos):
-                if de < 0:
-                    retracts += 1
+                value = float(words["E"])
+                de = value - e if e_absolute else value
+                e = value if e_absolute else e + value
+            if abs(nx - x) < 1e-9 and abs(ny - y) < 1e-9 and abs(nz - z) < 1e-9:
+                retracts += de < 0
                 continue
             extruding.append(de > 1e-9)
             extruded += max(de, 0.0)
-            points.append(new)
+            points.append((nx, ny, nz))
             lines.append(n)
             feeds.append(f)
-            pos = new
+            x, y, z = nx, ny, nz
         elif head == "G92":
-            if "E" in words:
-                e = words["E"]
-            for i, k in enumerate("XYZ"):
-                if k in words:
-                    pos[i] = words[k]
-        elif head == "G90":
-            absolute = True
-        elif head == "G91":
-            absolute = False
-        elif head == "M82":
-            e_absolute = True
-        elif head == "M83":
-            e_absolute = False
+            e = float(words.get("E", e))
+            x, y, z = (float(words.get(k, v)) for k, v in (("X", x), ("Y", y), ("Z", z)))
+        elif head in ("G90", "G91"):
+            absolute = head == "G90"
+        elif head in ("M82", "M83"):
+            e_absolute = head == "M82"
         elif head == "G4":
-            dwell += words.get("P", 0.0) / 1000.0 + words.get("S", 0.0)
-    pts = np.array(points)
+            dwell += float(words.get("P", 0.0)) / 1000.0 + float(words.get("S", 0.0))
+    pts = np.array(points, dtype=np.float64)
     ext = np.array(extruding, dtype=bool)
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1) if len(pts) > 1 else np.zeros(0)
     return Replay(pts, ext, np.array(lines, dtype=np.int64), extruded, float(seg[~ext].sum()),
@@ -99,7 +89,7 @@ class Finding:
     detail: str
 
 
-def audit(text: str, profile, limit: int = 1000) -> tuple[Replay, list[Finding]]:
+def audit(text: str, profile, limit: int = 1000, chunk: int = 20_000) -> tuple[Replay, list[Finding]]:
     """Replay ``text`` and list collisions, unsupported extruding strokes and positions
     outside the build volume, each with its line number (at most ``limit`` of each kind)."""
     rp = replay(text)
@@ -122,36 +112,44 @@ def audit(text: str, profile, limit: int = 1000) -> tuple[Replay, list[Finding]]
     s_start, s_end = pts[cut[:-1]], pts[cut[1:]]
     s_ext = ext[cut[:-1]]
     s_line = lines[cut[:-1]]
-    tips = sample_moves(s_start, s_end)
-    printed_idx = np.flatnonzero(s_ext)
-    printed = sample_moves(s_start[printed_idx], s_end[printed_idx])
-    printed.move = printed_idx[printed.move]
-    # A tip stays attached to the stroke just before its own when that one printed and ended here.
+    collisions, floating = 0, 0
+    # Strokes in chunks, in print order. Printed points stay in the active set only while a
+    # later stroke still goes below them (or within ρ of their height, which a stroke may
+    # start on): the print rises floor by floor, so the set stays about one floor of
+    # material and the check stays linear in the length of the G-code.
+    low = np.minimum(s_start[:, 2], s_end[:, 2])
+    future_low = np.minimum.accumulate(low[::-1])[::-1]
     prev_printed = np.concatenate([[False], s_ext[:-1]])
-    attached = np.where(prev_printed[tips.move], tips.move - 1, -1)
-    ti, qi = hit_pairs(nozzle, tips, printed, attached=attached, later_only=True)
-    if len(ti):
-        first = np.unique(tips.move[ti], return_index=True)[1]
-        for t, q in zip(ti[first][:limit], qi[first][:limit]):
-            stroke = int(tips.move[t])
-            findings.append(Finding("collision", int(s_line[stroke]), f"the nozzle at {np.round(tips.points[t], 3).tolist()} "
-                                    f"hits material printed by line {int(s_line[printed.move[q]])} at "
-                                    f"{np.round(printed.points[q], 3).tolist()}"))
-    # Support: every printing stroke that does not continue the one before it.
-    starts = [i for i in np.flatnonzero(s_ext) if not (i > 0 and s_ext[i - 1])]
-    if starts:
-        tree = cKDTree(printed.points) if len(printed.points) else None
-        floating = 0
-        for i in starts:
-            p = s_start[i]
-            if p[2] <= EPS_Z:
-                continue
-            ok = False
-            if tree is not None:
-                near = tree.query_ball_point(p, nozzle.joint_radius - 1e-9)
-                ok = any(printed.move[j] < i for j in near)
-            if not ok and floating < limit:
-                floating += 1
-                findings.append(Finding("floating", int(s_line[i]), f"printing starts at {np.round(p, 3).tolist()}, "
-                                        "neither on the bed nor on printed material"))
+    active = Samples(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+    for a in range(0, len(s_start), chunk):
+        b = min(a + chunk, len(s_start))
+        tips = sample_moves(s_start[a:b], s_end[a:b], first_move=a)
+        mine = a + np.flatnonzero(s_ext[a:b])
+        new = sample_moves(s_start[mine], s_end[mine])
+        new.move = mine[new.move]
+        printed = Samples(*(np.concatenate([x, y]) for x, y in zip(
+            (active.points, active.move, active.start, active.end), (new.points, new.move, new.start, new.end))))
+        # A tip stays attached to the stroke just before its own when that one printed and ended here.
+        attached = np.where(prev_printed[tips.move], tips.move - 1, -1)
+        ti, qi = hit_pairs(nozzle, tips, printed, attached=attached, later_only=True)
+        if len(ti) and collisions < limit:
+            first = np.unique(tips.move[ti], return_index=True)[1]
+            for t, q in zip(ti[first][:limit - collisions], qi[first][:limit - collisions]):
+                collisions += 1
+                findings.append(Finding("collision", int(s_line[tips.move[t]]),
+                                        f"the nozzle at {np.round(tips.points[t], 3).tolist()} hits material printed "
+                                        f"by line {int(s_line[printed.move[q]])} at {np.round(printed.points[q], 3).tolist()}"))
+        # Support: every printing stroke that does not continue a printing stroke.
+        starts = [i for i in mine.tolist() if not prev_printed[i] and s_start[i, 2] > EPS_Z]
+        if starts:
+            tree = cKDTree(printed.points) if len(printed.points) else None
+            for i in starts:
+                near = tree.query_ball_point(s_start[i], nozzle.joint_radius - 1e-9) if tree is not None else []
+                if not any(printed.move[j] < i for j in near) and floating < limit:
+                    floating += 1
+                    findings.append(Finding("floating", int(s_line[i]), f"printing starts at "
+                                            f"{np.round(s_start[i], 3).tolist()}, neither on the bed nor on printed material"))
+        if b < len(s_start):
+            keep = printed.points[:, 2] > future_low[b] - nozzle.joint_radius
+            active = Samples(printed.points[keep], printed.move[keep], printed.start[keep], printed.end[keep])
     return rp, findings

@@ -65,6 +65,7 @@ class Samples:
     move: np.ndarray  # (n,) int: index of the move the point belongs to
     start: np.ndarray  # (n, 3): that move's start
     end: np.ndarray  # (n, 3): that move's end
+    keep: np.ndarray | None = None  # indices into the samples these were taken from, if a subset
 
 
 def sample_moves(starts: np.ndarray, ends: np.ndarray, step: float = STEP_MM, first_move: int = 0) -> Samples:
@@ -95,6 +96,31 @@ def merge_collinear(points: np.ndarray, extruding: np.ndarray | None = None) -> 
     return np.concatenate([[0], np.flatnonzero(~same) + 1, [len(points) - 1]])
 
 
+def _lowest_on_verticals(tips: Samples, nozzle: Nozzle) -> Samples:
+    """Drop tips of vertical moves that cannot hit anything a lower tip of the move misses.
+
+    On a vertical move every tip has the same xy, and the lower the tip the larger both the
+    height of a point above it and the nozzle's width there: the lowest tip hits all that
+    any tip hits. Exemptions differ only inside ρ of the start (the attached strand), so one
+    lowest tip is kept inside that ball and one outside. The result is exact, and the
+    returned samples carry ``keep``, the indices of the kept tips in the original samples.
+    """
+    vertical = np.hypot(*(tips.end - tips.start)[:, :2].T) < 1e-9
+    d = tips.points - tips.start
+    near = np.einsum("ij,ij->i", d, d) < nozzle.joint_radius ** 2
+    group = tips.move * 2 + near
+    order = np.lexsort((tips.points[:, 2], group))
+    first = np.concatenate([[True], group[order][1:] != group[order][:-1]])
+    lowest = np.zeros(len(group), bool)
+    lowest[order[first]] = True
+    keep = np.flatnonzero(~vertical | lowest)
+    if len(keep) == len(group):
+        return tips
+    out = Samples(tips.points[keep], tips.move[keep], tips.start[keep], tips.end[keep])
+    out.keep = keep
+    return out
+
+
 def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndarray | None = None,
               later_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The (tip, printed point) index pairs where the tip hits the point.
@@ -107,16 +133,19 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
     empty = np.zeros(0, np.int64)
     if len(tips.points) == 0 or len(printed.points) == 0:
         return empty, empty
+    few = _lowest_on_verticals(tips, nozzle)
     # Only points above the lowest tip, and tips below the highest point, can meet.
-    q_keep = np.flatnonzero(printed.points[:, 2] > tips.points[:, 2].min() + EPS_Z)
-    t_keep = np.flatnonzero(tips.points[:, 2] < printed.points[:, 2].max() - EPS_Z)
+    q_keep = np.flatnonzero(printed.points[:, 2] > few.points[:, 2].min() + EPS_Z)
+    t_keep = np.flatnonzero(few.points[:, 2] < printed.points[:, 2].max() - EPS_Z)
     if len(q_keep) == 0 or len(t_keep) == 0:
         return empty, empty
     q = printed.points
     tree_q = cKDTree(q[q_keep, :2])
-    tree_p = cKDTree(tips.points[t_keep, :2])
+    tree_p = cKDTree(few.points[t_keep, :2])
     pairs = tree_p.sparse_distance_matrix(tree_q, nozzle.reach, output_type="ndarray")
     ti, qi = t_keep[pairs["i"]], q_keep[pairs["j"]]
+    if few.keep is not None:
+        ti = few.keep[ti]
     if later_only:
         keep = printed.move[qi] < tips.move[ti]
         ti, qi = ti[keep], qi[keep]

@@ -40,3 +40,5 @@ regions:
 output:
   grid_json: true
   report_json: true
+  gcode: true
+  preview: true          # preview.png: needs matplotlib (make demo installs it)

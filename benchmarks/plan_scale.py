@@ -1,0 +1,93 @@
+"""Plan the bundled metacarpal at about 10^4, 10^5 and 10^6 arxels: seconds and peak memory per
+stage, and the fitted exponent of plan time against arxels.
+
+Each size runs in a fresh process on one core (OPENBLAS/OMP threads 1). The mesh is scaled up
+(R stays at the profile's 8 mm, above the smallest printable arxel) and printed on a profile
+with a build volume large enough for it. Usage: python benchmarks/plan_scale.py [--sizes 1e4 1e5 1e6]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+MESH = ROOT / "examples" / "meshes" / "metacarpal3.stl"
+# Arxels per unit of scale³ for this mesh at R = 8 mm, measured once at scale 10 (about 30 k).
+CHILD = r"""
+import json, resource, sys, time
+from pathlib import Path
+from arxeld.job import load_job, PlanLimits
+from arxeld.pluginmanager import make_plugin_manager
+from arxeld import pipeline
+job = load_job(sys.argv[1], limits=PlanLimits(max_cells=10**9, max_leaves=10**8))
+out = Path(sys.argv[2])
+marks = []
+def progress(stage, done, steps):
+    marks.append((stage, time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+t0 = time.perf_counter()
+report = pipeline.run(job, make_plugin_manager(entry_points=False), out, progress=progress)
+total = time.perf_counter() - t0
+peak = {}
+for stage, _, rss in marks:
+    peak[stage] = max(peak.get(stage, 0), rss)
+print(json.dumps({"leaves": report["arxels"]["leaves"], "total_s": total,
+                  "seconds": {k: v["seconds"] for k, v in report["stages"].items() if "seconds" in v},
+                  "peak_rss_mb_by_stage": {k: round(v / 1024, 1) for k, v in peak.items()},
+                  "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                  "fidelity": report["solve"]["fidelity"], "audit": report["audit"]}))
+"""
+
+
+def run(scale: float, work: Path) -> dict:
+    profile = yaml.safe_load((ROOT / "profiles" / "generic-marlin-delta.yaml").read_text())
+    profile["machine"] = {"kind": "delta", "build_radius_mm": 100000.0, "build_height_mm": 100000.0}
+    (work / "big.yaml").write_text(yaml.safe_dump(profile))
+    job = work / f"job-{scale:g}.yaml"
+    job.write_text(yaml.safe_dump({"mesh": str(MESH), "units": "m", "scale": scale, "resolution": 8,
+                                   "profile": "big.yaml", "output": {"grid_json": True, "obj": False}}))
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmd = ["taskset", "-c", "0"] if subprocess.run(["which", "taskset"], capture_output=True).returncode == 0 else []
+    res = subprocess.run(cmd + [sys.executable, "-c", CHILD, str(job), str(work / f"out-{scale:g}")],
+                         capture_output=True, text=True, env=env)
+    if res.returncode != 0:
+        raise SystemExit(res.stderr)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", nargs="+", type=float, default=[1e4, 1e5, 1e6])
+    args = ap.parse_args()
+    per_scale3 = 30.0  # calibrated below
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        probe = run(10.0, work)
+        per_scale3 = probe["leaves"] / 1000.0
+        rows = []
+        for target in args.sizes:
+            scale = (target / per_scale3) ** (1 / 3)
+            r = run(scale, work)
+            rows.append(r)
+            print(f"{r['leaves']:>9,} arxels  {r['total_s']:7.1f} s  peak {r['peak_rss_mb']:7.0f} MB  "
+                  f"fidelity {r['fidelity']:.3f}  audit {r['audit']['collisions']}/{r['audit']['floating']}/"
+                  f"{r['audit']['outside']}", flush=True)
+            print("    seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in r["seconds"].items()))
+            print("    peak MB after: " + ", ".join(f"{k} {v:.0f}" for k, v in r["peak_rss_mb_by_stage"].items()))
+        n = np.array([r["leaves"] for r in rows], float)
+        t = np.array([r["total_s"] for r in rows], float)
+        if len(rows) >= 2:
+            slope = np.polyfit(np.log(n), np.log(t), 1)[0]
+            print(f"fitted exponent of plan time against arxels: {slope:.2f}")
+
+
+if __name__ == "__main__":
+    main()
