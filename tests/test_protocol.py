@@ -4,8 +4,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from arxeld.gcode import lines as L
-from arxeld.gcode.protocol import (FirmwareSaid, HostProtocol, JobAborted, JobFinished, LinkSettings, Ready,
-                                   TemperatureReport, TimedOut)
+from arxeld.gcode.protocol import (POKE, TRANSITIONS, FirmwareSaid, HostProtocol, JobAborted, JobFinished, LinkSettings,
+                                   LinkState, Ready, StateChanged, TemperatureReport, TimedOut)
 from arxeld.mock.firmware import MockSettings
 
 from simulate import executed_moves, moves, simulate
@@ -59,10 +59,9 @@ def test_every_reply_form(text, expected):
 def ready_host(**kw) -> HostProtocol:
     host = HostProtocol(LinkSettings(**kw))
     host.connect(0.0)
-    host.receive_data(b"start\n", 0.0)
     assert host.data_to_send(0.0) == SYNC + SYNC
     events = host.receive_data(b"ok\nok\n", 0.0)
-    assert any(isinstance(e, Ready) for e in events)
+    assert Ready() in events and StateChanged(LinkState.SYNCING, LinkState.READY) in events
     assert host.data_to_send(0.0) == L.numbered(1, "M115")
     host.receive_data(b"FIRMWARE_NAME:Marlin\nCap:AUTOREPORT_TEMP:0\nok\n", 0.0)
     return host
@@ -74,29 +73,67 @@ def sent_lines(data: bytes) -> list[int]:
 
 # --- connection ---------------------------------------------------------------------------
 
-def test_waits_for_start_then_resyncs_twice():
+def test_handshake_goes_at_once_and_is_repeated_until_an_ok():
+    host = HostProtocol(LinkSettings(handshake_interval_s=1.0))
+    assert host.connect(0.0) == [StateChanged(LinkState.CLOSED, LinkState.SYNCING)]
+    assert host.data_to_send(0.0) == SYNC + SYNC  # no wait for 'start': a native-USB board never says it
+    host.poll(0.99)
+    assert host.data_to_send(0.99) == b""
+    host.poll(1.0)
+    assert host.data_to_send(1.0) == SYNC + SYNC
+    events = host.receive_data(b"ok\n", 1.01)
+    assert Ready() in events and host.state == LinkState.READY
+    # The three handshakes still unanswered stay counted: their oks are still to come.
+    assert len(host._in_flight) == 3
+
+
+def test_start_while_syncing_is_a_reboot_and_restarts_the_handshake():
     host = HostProtocol()
     host.connect(0.0)
-    assert host.data_to_send(0.0) == b""
+    host.data_to_send(0.0)  # lost in the bootloader of a board that resets on open
     host.receive_data(b"echo: boot banner\nsta", 0.1)
     assert host.data_to_send(0.1) == b""
     host.receive_data(b"rt\n", 0.2)
     assert host.data_to_send(0.2) == SYNC + SYNC
+    assert len(host._in_flight) == 2  # the handshakes sent before the reboot can never be answered
+    host.receive_data(b"ok\nok\n", 0.3)
+    assert host.state == LinkState.READY and host.data_to_send(0.3) == L.numbered(1, "M115")
 
 
-def test_connect_timeout_resyncs_without_start():
-    host = HostProtocol(LinkSettings(connect_timeout_s=2.0))
+def test_handshake_repeats_never_overfill_a_busy_firmware():
+    host = HostProtocol(LinkSettings(rx_buffer_bytes=64, handshake_interval_s=1.0))
     host.connect(0.0)
-    host.poll(1.9)
-    assert host.data_to_send(1.9) == b""
-    host.poll(2.0)
-    assert host.data_to_send(2.0) == SYNC + SYNC
+    sent = host.data_to_send(0.0)
+    for t in range(1, 10):
+        host.poll(float(t))
+        sent += host.data_to_send(float(t))
+    assert len(sent) == 2 * len(SYNC + SYNC) <= 63
+
+
+def test_no_answer_to_the_handshake_gives_up():
+    host = HostProtocol(LinkSettings(connect_timeout_s=3.0))
+    host.connect(0.0)
+    host.poll(2.9)
+    assert host.state == LinkState.SYNCING
+    assert StateChanged(LinkState.SYNCING, LinkState.CLOSED) in host.poll(3.0)
+    assert "none of the M110 handshakes" in host.abort_reason
+
+
+def test_every_state_change_is_an_event_and_follows_the_table():
+    host = ready_host()
+    seen = [host.state]
+    for event in host.start_job(moves(3), 0.0) + host.pause() + host.resume() + host.cancel():
+        if isinstance(event, StateChanged):
+            assert event.old == seen[-1] and any(k[0] == event.old and v == event.new for k, v in TRANSITIONS.items())
+            seen.append(event.new)
+    assert seen == [LinkState.READY, LinkState.PRINTING, LinkState.PAUSED, LinkState.PRINTING, LinkState.READY]
+    with pytest.raises(RuntimeError, match="not allowed"):
+        host.resume()  # not paused: the table has no (ready, resume)
 
 
 def test_capabilities_choose_autoreport_over_polling():
     host = HostProtocol(LinkSettings(temperature_interval_s=2.0))
     host.connect(0.0)
-    host.receive_data(b"start\n", 0.0)
     host.data_to_send(0.0)
     host.receive_data(b"ok\nok\n", 0.0)
     host.data_to_send(0.0)  # M115
@@ -122,8 +159,9 @@ def test_rx_byte_window_never_overfills_the_firmware_buffer():
     host = ready_host(rx_buffer_bytes=128)
     host.start_job(moves(50), 0.0)
     data = host.data_to_send(0.0)
-    assert 0 < len(data) <= 127
-    assert len(data) + len(L.numbered(len(sent_lines(data)) + 2, moves(50)[len(sent_lines(data))])) > 127
+    # Every line leaves room for one M105 poke (see the stall tests).
+    assert 0 < len(data) + len(POKE) <= 127
+    assert len(data) + len(L.numbered(len(sent_lines(data)) + 2, moves(50)[len(sent_lines(data))])) + len(POKE) > 127
     assert host.data_to_send(0.0) == b""  # window full
     host.receive_data(b"ok\n", 0.01)
     more = host.data_to_send(0.01)
@@ -162,7 +200,8 @@ def test_job_finishes_only_when_the_last_line_is_proven_accepted():
     # A plain ok also follows a rejected line whose resend request may have been lost.
     assert host.receive_data(b"ok\n", 1.0) == []
     assert host.data_to_send(1.0) == L.numbered(4, "M105")
-    assert host.receive_data(TEMP_OK, 1.1) == [JobFinished(2), TemperatureReport({"T": (20.0, 0.0), "B": (20.0, 0.0)})]
+    assert host.receive_data(TEMP_OK, 1.1) == [StateChanged(LinkState.PRINTING, LinkState.READY), JobFinished(2),
+                                               TemperatureReport({"T": (20.0, 0.0), "B": (20.0, 0.0)})]
 
 
 def test_lost_resend_request_at_the_end_of_a_job_is_recovered():
@@ -288,10 +327,42 @@ def test_autoreported_temperatures_do_not_hide_lost_oks():
     assert isinstance(host.poll(1.0)[0], TimedOut)
 
 
-def test_wait_means_lost_oks():
+def test_wait_holds_the_window_and_a_poke_tells_which_lines_are_done():
     host, first = _printing(n_lines=3)
     host.receive_data(b"wait\n", 0.5)
-    assert not host._in_flight and host.data_to_send(0.5) == L.numbered(first[-1] + 1, "M105")
+    # The lines stay counted in flight (their oks may yet come); only a poke goes out.
+    assert [f.n for f in host._in_flight if f.n] == first
+    assert host.data_to_send(0.5) == POKE
+    events = host.receive_data(TEMP_OK, 0.6)
+    assert not host._in_flight  # "ok T:" came after every line before the poke
+    assert sent_lines(host.data_to_send(0.6)) == [first[-1] + 1]  # M105 proves the end of the job
+    assert JobFinished(3) in host.receive_data(TEMP_OK, 0.7) and JobFinished(3) not in events
+
+
+def test_late_oks_after_a_stall_free_the_right_lines_and_never_overfill():
+    host, first = _printing(n_lines=100, ok_timeout_s=1.0, rx_buffer_bytes=128)
+    in_flight = sum(f.size for f in host._in_flight)
+    events = host.poll(1.0)  # the firmware stopped reading: silence
+    assert events == [TimedOut(1, 1.0)]
+    assert host.data_to_send(1.0) == POKE and in_flight + len(POKE) <= 127
+    host.poll(2.0)
+    assert host.data_to_send(2.0) == b""  # one poke at a time: a second could overfill a full buffer
+    # The stall ends: the oks come late, one per line, then the poke's "ok T:".
+    host.receive_data(b"ok\n", 2.5)
+    assert [f.n for f in host._in_flight][:2] == first[1:3]
+    assert host.data_to_send(2.5) == b""  # still held: the window opens when the poke is answered
+    host.receive_data(b"ok\n" * (len(first) - 1) + TEMP_OK, 2.6)
+    assert not host._in_flight
+    assert sent_lines(host.data_to_send(2.6))[0] == first[-1] + 1
+
+
+def test_a_poke_answer_resynchronises_a_count_that_lost_oks():
+    host, first = _printing(n_lines=100, ok_timeout_s=1.0)
+    host.poll(1.0)
+    assert host.data_to_send(1.0) == POKE
+    # Every line ran but its ok was lost: only the poke answers.
+    host.receive_data(TEMP_OK, 1.1)
+    assert not host._in_flight and sent_lines(host.data_to_send(1.1))[0] == first[-1] + 1
 
 
 # --- resets, halts, emergency stop ---------------------------------------------------------------
@@ -315,10 +386,12 @@ def test_halt_ends_the_job():
 
 def test_emergency_stop_is_out_of_band_numbered_then_heaters_off():
     host, first = _printing()
-    data = host.emergency_stop()
+    events = host.emergency_stop()
+    assert StateChanged(LinkState.READY, LinkState.HALTED) in events
+    assert any(isinstance(e, JobAborted) and "emergency stop" in e.reason for e in events)
     n = first[-1] + 1
-    assert data == L.numbered(n, "M112") + b"M104 S0\nM140 S0\n"
-    assert host.state == "halted" and host.data_to_send(1.0) == b""
+    assert host.data_to_send(1.0) == b"M112\n" + L.numbered(n, "M112") + b"M104 S0\nM140 S0\n"
+    assert host.state == LinkState.HALTED and host.data_to_send(1.1) == b""
 
 
 # --- the same bytes, split anywhere ----------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from typing import Iterable, Iterator
 
 
 def checksum(data: bytes) -> int:
@@ -18,6 +19,32 @@ def numbered(n: int, command: str) -> bytes:
     """``N<n> <command>*<checksum>\\n`` as bytes."""
     body = f"N{n} {command}".encode("ascii")
     return body + b"*%d\n" % checksum(body)
+
+
+# A bound on the line numbers a job can be sent with (the link numbers host commands too),
+# and the widest checksum, for counting a line's length before it is numbered.
+MAX_LINE_NUMBER = 99_999_999
+_WIDEST = len(f"N{MAX_LINE_NUMBER} *255\n")
+
+
+def too_long_lines(lines: Iterable[str], max_cmd_size: int) -> Iterator[tuple[int, int]]:
+    """(line number in the file, 1-based; numbered length) of each command that cannot fit.
+
+    Marlin copies a line into a buffer of MAX_CMD_SIZE bytes and silently drops what does
+    not fit (``process_stream_char`` in ``gcode/queue.cpp``), and the truncated line then
+    fails its checksum forever. So the whole numbered line ``N<n> <cmd>*<cs>`` must fit in
+    MAX_CMD_SIZE bytes, its terminating NUL counted where the newline was: the length
+    counted here is ``len(f"N<n> {cmd}*<cs>\n")`` in bytes, with comments and surrounding
+    blanks stripped as the link strips them, and with the widest line number the link can
+    use (8 digits) and the widest checksum (3 digits), since the wire number is not known
+    before printing. Blank and comment-only lines never go out and are never reported.
+    """
+    for number, line in enumerate(lines, 1):
+        command = clean(line)
+        if command:
+            length = len(command.encode("utf-8")) + _WIDEST
+            if length > max_cmd_size:
+                yield number, length
 
 
 def clean(line: str) -> str:
@@ -104,6 +131,13 @@ class Capability:
 
 
 @dataclass(frozen=True)
+class FirmwareInfo:
+    """M115's first line: ``FIRMWARE_NAME:Marlin 2.1.2 ... PROTOCOL_VERSION:1.0 ...``."""
+
+    fields: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class Message:
     """Anything else the firmware says (echo:, FIRMWARE_NAME:, unknown lines)."""
 
@@ -114,6 +148,7 @@ _OK_ARGS = re.compile(r"\b([NPB])(\d+)")
 _RESEND = re.compile(r"^(?:Resend:\s*|rs\s+N?)(\d+)\s*$", re.IGNORECASE)
 _LAST_LINE = re.compile(r"Last Line:\s*(\d+)")
 _TEMP = re.compile(r"\b(T\d*|B|C|P|R):\s*(-?\d+(?:\.\d+)?)(?:\s*/\s*(-?\d+(?:\.\d+)?))?")
+_INFO_KEY = re.compile(r"\b([A-Z][A-Z_]*):")
 _LINE_ERRORS = (
     ("checksum mismatch", "checksum"),
     ("line number is not last line number+1", "line_number"),
@@ -164,6 +199,10 @@ def parse_reply(line: str) -> list:
         return [Wait()]
     if low == "start":
         return [Start()]
+    if text.startswith("FIRMWARE_NAME:"):
+        keys = list(_INFO_KEY.finditer(text))
+        ends = [k.start() for k in keys[1:]] + [len(text)]
+        return [FirmwareInfo({k.group(1): text[k.end():end].strip() for k, end in zip(keys, ends)})]
     if low.startswith("cap:"):
         parts = text.split(":")
         if len(parts) >= 3:

@@ -1,26 +1,70 @@
-"""The host side of the Marlin line protocol as a sans-IO state machine.
+"""The host side of the Marlin line protocol as a sans-IO state machine, in the manner of h11.
 
-Bytes from the firmware go in through :meth:`HostProtocol.receive_data`, bytes for the
-firmware come out of :meth:`HostProtocol.data_to_send`, and :meth:`HostProtocol.poll`
-runs the timers. Every call takes ``now`` (seconds, any monotonic clock): the machine
-owns no socket, thread, sleep or clock, so the same bytes, split anywhere, give the same
-events, and tests can drive hours of protocol in microseconds.
+Bytes from the firmware go in through :meth:`HostProtocol.receive_data`; every byte for the
+firmware, in band or not, comes out of :meth:`HostProtocol.data_to_send`; :meth:`HostProtocol.poll`
+runs the timers. Every call takes ``now`` (seconds, any monotonic clock): the machine owns
+no socket, thread, sleep or clock, so the same bytes, split anywhere, give the same events,
+and tests can drive hours of protocol in microseconds.
+
+The link's state is a :class:`LinkState`; it changes only in :meth:`HostProtocol._transition`,
+which consults the one table :data:`TRANSITIONS` and reports each change as a
+:class:`StateChanged` event. Every public method returns the events it caused.
 
 Flow control keeps the bytes of unacknowledged lines within the firmware's RX buffer, or
-follows ADVANCED_OK's free-buffer count when the firmware sends it, or sends one line per
-ok when asked to. A bounded history of sent lines, always larger than the window, serves
-resend requests; a request outside it aborts the job rather than send a wrong line.
+follows ADVANCED_OK's line numbers when the firmware sends them, or sends one line per ok
+when asked to. A lost ok leaves its line counted in flight, never the other way round: after
+a silence or a ``wait`` the window is held and an M105 poke, whose ``ok T:`` can only come
+once every line before it has run, tells which lines are done. A bounded history of sent
+lines, always larger than the window, serves resend requests; a request outside it aborts the
+job rather than send a wrong line.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Iterable, Iterator
 
 from . import lines as L
 
+# --- states and the one transition table ---------------------------------------------------
+
+
+class LinkState(StrEnum):
+    CLOSED = "closed"  # no port, or the port is gone, or the link gave up
+    SYNCING = "syncing"  # the M110 handshake is out, repeated until an ok answers
+    READY = "ready"  # synchronised, no job
+    PRINTING = "printing"  # job lines are fed
+    PAUSED = "paused"  # a job is loaded but not fed; lines in flight complete
+    HALTED = "halted"  # the firmware was killed (M112 or its own error): nothing can be commanded
+
+
+S = LinkState
+# (state, trigger) -> new state. Anything not listed is a bug in the caller or in the machine.
+TRANSITIONS: dict[tuple[LinkState, str], LinkState] = {
+    **{(s, "connect"): S.SYNCING for s in (S.CLOSED, S.READY, S.HALTED)},
+    **{(s, "resync"): S.SYNCING for s in (S.SYNCING, S.READY)},  # a 'start': the firmware rebooted
+    (S.SYNCING, "synced"): S.READY,
+    (S.READY, "start_job"): S.PRINTING,
+    (S.PRINTING, "pause"): S.PAUSED,
+    (S.PAUSED, "resume"): S.PRINTING,
+    (S.PRINTING, "job_done"): S.READY,
+    **{(s, "abort"): S.READY for s in (S.PRINTING, S.PAUSED)},
+    **{(s, "halt"): S.HALTED for s in (S.SYNCING, S.READY, S.PRINTING, S.PAUSED)},
+    **{(s, "give_up"): S.CLOSED for s in (S.SYNCING, S.READY, S.PRINTING, S.PAUSED)},
+    **{(s, "lost"): S.CLOSED for s in S},
+}
+_JOB_STATES = (S.PRINTING, S.PAUSED)
+_LINKED = (S.SYNCING, S.READY, S.PRINTING, S.PAUSED)  # states in which lines go out
+
 # --- events --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StateChanged:
+    old: LinkState
+    new: LinkState
 
 
 @dataclass(frozen=True)
@@ -66,7 +110,8 @@ class LinkSettings:
     history_size: int = 1024
     ok_timeout_s: float = 4.0
     long_command_timeout_s: float = 1800.0
-    connect_timeout_s: float = 5.0
+    handshake_interval_s: float = 1.0  # the M110 handshake is repeated this often until an ok answers
+    connect_timeout_s: float = 30.0  # give up when no handshake is answered for this long
     max_timeouts: int = 5
     max_resends_per_line: int = 20
     temperature_interval_s: float = 2.0
@@ -86,20 +131,30 @@ class LinkStats:
     resend_requests: int = 0
     resend_requests_ignored: int = 0
     timeouts: int = 0
+    pokes: int = 0  # M105 sent to find out which lines are done after a silence or 'wait'
     oks: int = 0
     job_lines_sent: int = 0  # distinct job lines put on the wire
 
 
 @dataclass
 class _InFlight:
-    n: int
+    n: int | None  # None: an unnumbered out-of-band line (its ok still comes, in order)
     size: int
-    long: bool
+    long: bool = False
+    job: bool = False
+    m105: bool = False
+
+
+_SYNC = L.numbered(0, "M110 N0")
+# Sent twice: a partial line left in the firmware's RX buffer can spoil the first.
+_HANDSHAKE = _SYNC + _SYNC
+_HEATERS_OFF = b"M104 S0\nM140 S0\n"  # unnumbered: accepted whatever the line count
+POKE = b"M105\n"  # unnumbered, for the same reason: see HostProtocol._poke_now
+# Commands Marlin's emergency parser acts on as the bytes arrive (M112 has its own path).
+EMERGENCY_COMMANDS = frozenset({"M108", "M410"})
 
 
 # --- the machine ---------------------------------------------------------------------------
-
-CONNECTING, SYNCING, READY, PRINTING, HALTED, CLOSED = "connecting", "syncing", "ready", "printing", "halted", "closed"
 
 
 @dataclass
@@ -107,15 +162,17 @@ class HostProtocol:
     settings: LinkSettings = field(default_factory=LinkSettings)
 
     def __post_init__(self) -> None:
-        self.state = CONNECTING
+        self.state = LinkState.CLOSED
         self.stats = LinkStats()
         self.capabilities: dict[str, bool] = {}
+        self.firmware: dict[str, str] = {}  # M115's fields: FIRMWARE_NAME, PROTOCOL_VERSION, ...
         self.temperatures: dict = {}
         self.abort_reason: str | None = None
+        self._events: list = []
         self._rx = bytearray()
-        self._out = bytearray()  # raw bytes that bypass flow control (resync, M112, heaters off)
+        self._out = bytearray()  # bytes that bypass the job queue (handshake, M112, heaters off, M108)
         self._next_n = 1
-        self._history: dict[int, tuple[str, bytes]] = {}  # n -> (command, numbered line)
+        self._history: dict[int, tuple[str, bytes, bool]] = {}  # n -> (command, numbered line, is job)
         self._in_flight: deque[_InFlight] = deque()
         self._host_queue: deque[str] = deque()
         self._job: Iterator[str] | None = None
@@ -128,64 +185,130 @@ class HostProtocol:
         self._resend_counts: dict[int, int] = {}
         self._confirmed = 0  # highest line number the firmware is known to have executed
         self._last_job_n = 0
-        self._m105_sent: deque[int] = deque()  # numbers of M105 lines, in sending order
         self._expect_resend_ok = False
         self._popped_at_resend = False
         self._resend_followers = [0, 0]  # replies right after a resend request: [not ok, ok]
         self._advanced = False
-        self._t_start: float | None = None
+        self._poke: _InFlight | None = None  # the M105 poke in flight; the window is held until it is answered
+        self._t_sync = 0.0  # when the handshake was last sent
+        self._t_sync_start = 0.0  # when the current handshake attempt began
         self._t_rx = 0.0
         self._t_temp = 0.0
         self._consecutive_timeouts = 0
         self._long_in_flight = 0
         self._autoreport = False
 
+    def _transition(self, trigger: str) -> None:
+        """The only place the state changes: by the table, with an event for each change."""
+        new = TRANSITIONS.get((self.state, trigger))
+        if new is None:
+            raise RuntimeError(f"{trigger!r} is not allowed while the link is {self.state}")
+        if new != self.state:
+            self._events.append(StateChanged(self.state, new))
+            self.state = new
+
+    def _take_events(self) -> list:
+        events, self._events = self._events, []
+        return events
+
     # -- the caller's API ------------------------------------------------------------------
 
-    def connect(self, now: float) -> None:
-        """The port is open: wait for ``start`` or ``ok``, then resynchronise."""
-        self.state = CONNECTING
-        self._t_start = self._t_rx = now
+    def connect(self, now: float) -> list:
+        """The port is open: send the handshake at once; it is repeated until an ok answers.
 
-    def start_job(self, commands: Iterable[str], now: float) -> None:
+        A board that resets on open loses it in its bootloader and says ``start`` later,
+        which sends it again; a board that does not reset (most with native USB) answers
+        it at once, so no fixed wait comes before the first line.
+        """
+        self._transition("connect")
+        self._t_sync_start = now
+        self._sync(now, fresh=True)
+        return self._take_events()
+
+    def start_job(self, commands: Iterable[str], now: float) -> list:
         """Queue a job; comments and blank lines are dropped here."""
-        if self.state not in (READY, PRINTING):
+        if self.state != S.READY:
             raise RuntimeError(f"cannot start a job while {self.state}")
         self._job = (c for c in (L.clean(x) for x in commands) if c)
         self._job_peek = None
         self._job_count = 0
         self.abort_reason = None
-        self.state = PRINTING
+        self._transition("start_job")
         self._t_rx = max(self._t_rx, now)
+        return self._take_events()
 
-    def send_command(self, command: str) -> None:
-        """Queue a host command (numbered, ahead of job lines)."""
+    def pause(self) -> list:
+        """Stop feeding job lines at a line boundary; lines in flight complete, host commands still go."""
+        self._transition("pause")
+        return self._take_events()
+
+    def resume(self) -> list:
+        """Feed job lines again from where :meth:`pause` stopped."""
+        self._transition("resume")
+        self._check_done()
+        return self._take_events()
+
+    @property
+    def paused(self) -> bool:
+        return self.state == S.PAUSED
+
+    def send_command(self, command: str) -> list:
+        """Queue a host command, numbered and ahead of job lines.
+
+        M108 and M410 go out of band, at once and unnumbered, when the firmware reported
+        ``Cap:EMERGENCY_PARSER:1``: its parser acts on them as the bytes arrive, whatever is
+        queued ahead. Without it they would only sit in the RX buffer, so they queue normally.
+        """
         command = L.clean(command)
-        if command:
+        if not command:
+            return []
+        if L.command_word(command) in EMERGENCY_COMMANDS and self.capabilities.get("EMERGENCY_PARSER"):
+            data = command.encode("ascii") + b"\n"
+            self._out += data
+            # The line is still read and answered with an ok after what is ahead of it.
+            self._in_flight.append(_InFlight(None, len(data)))
+            self.stats.bytes_sent += len(data)
+        else:
             self._host_queue.append(command)
+        return []
 
     def cancel(self, reason: str = "cancelled") -> list:
         """Stop the job now: no further job lines, heaters off."""
-        return self._abort(reason)
+        self._abort(reason)
+        return self._take_events()
 
-    def emergency_stop(self) -> bytes:
-        """M112 out of band, numbered, then heaters off; the link is halted afterwards."""
-        data = L.numbered(self._next_n, "M112") + b"M104 S0\nM140 S0\n"
+    def emergency_stop(self) -> list:
+        """M112 out of band, raw and numbered, then heaters off; the link is halted afterwards.
+
+        The raw M112 is taken even while the firmware waits for a resend (which would
+        reject the numbered one); the numbered one is caught by checksum if noise hit the
+        raw one. Either kills the firmware.
+        """
+        if self.state in (S.CLOSED, S.HALTED):
+            return []
+        self._out += b"M112\n" + L.numbered(self._next_n, "M112") + _HEATERS_OFF
         self._abort("emergency stop (M112)", heaters_off=False)
-        self.state = HALTED
-        return data
+        self._transition("halt")
+        return self._take_events()
 
     def connection_lost(self, why: str) -> list:
         """The port went away: the job ends, and nothing can be commanded."""
-        events = self._abort(f"serial port lost: {why}", heaters_off=False)
-        self.state = CLOSED
-        return events
+        self._abort(f"serial port lost: {why}", heaters_off=False)
+        self._transition("lost")
+        return self._take_events()
+
+    def job_progress(self) -> tuple[int, int]:
+        """(job lines acknowledged, job lines sent): acknowledged means neither in flight nor due for resending."""
+        open_lines = {f.n for f in self._in_flight if f.job}
+        if self._resend_from is not None:
+            open_lines.update(n for n in range(self._resend_from, self._next_n) if self._history[n][2])
+        sent = self.stats.job_lines_sent
+        return max(0, sent - len(open_lines)), sent
 
     # -- bytes in ------------------------------------------------------------------------
 
     def receive_data(self, data: bytes, now: float) -> list:
         """Feed bytes from the firmware; return the events they complete."""
-        events: list = []
         self._rx += data
         while True:
             i = self._rx.find(b"\n")
@@ -194,13 +317,12 @@ class HostProtocol:
             raw = bytes(self._rx[:i])
             del self._rx[:i + 1]
             for reply in L.parse_reply(raw.decode("utf-8", "replace")):
-                events += self._on_reply(reply, now)
+                self._on_reply(reply, now)
         if len(self._rx) > 4096:  # a firmware that never sends a newline
             del self._rx[:-1024]
-        return events
+        return self._take_events()
 
-    def _on_reply(self, reply, now: float) -> list:
-        events: list = []
+    def _on_reply(self, reply, now: float) -> None:
         if self._expect_resend_ok:
             self._expect_resend_ok = False
             followed_by_ok = isinstance(reply, L.Ok)
@@ -214,68 +336,75 @@ class HostProtocol:
             self._consecutive_timeouts = 0
         match reply:
             case L.Ok():
-                events += self._on_ok(reply, now)
+                self._on_ok(reply)
             case L.Resend(line=n):
-                events += self._on_resend(n)
+                self._on_resend(n)
             case L.LineError(text=text):
-                events.append(FirmwareSaid(text))
+                self._events.append(FirmwareSaid(text))
             case L.Busy():
                 pass  # a long command runs; the reply timer was reset above
             case L.Wait():
-                # The firmware is idle with nothing queued: any line still counted in
-                # flight lost its ok on the way back.
-                self._clear_in_flight()
-                events += self._check_done()
+                # The firmware is idle with nothing queued, so any line still counted in
+                # flight lost its ok, or was lost itself. Which, a poke will tell.
+                if self._in_flight and self.state != S.SYNCING:
+                    self._poke_now()
+                self._check_done()
             case L.Start():
-                if self.state == PRINTING:
-                    events += self._abort("the firmware restarted mid-job (it sent 'start'); its state is lost")
-                if self.state != HALTED:
-                    self._resync(now)
+                if self.state in _JOB_STATES:
+                    self._abort("the firmware restarted mid-job (it sent 'start'); its state is lost")
+                if self.state in (S.SYNCING, S.READY):
+                    self._transition("resync")
+                    self._t_sync_start = now
+                    self._sync(now, fresh=True)
             case L.Halted(text=text):
-                events += self._abort(f"the firmware halted: {text}", heaters_off=False)
-                self.state = HALTED
+                if self.state in _LINKED:
+                    self._abort(f"the firmware halted: {text}", heaters_off=False)
+                    self._transition("halt")
             case L.Temperatures(readings=r):
                 self.temperatures.update(r)
-                events.append(TemperatureReport(r))
+                self._events.append(TemperatureReport(r))
+            case L.FirmwareInfo(fields=info):
+                self.firmware.update(info)
             case L.Capability(name=name, enabled=on):
                 self.capabilities[name] = on
                 if name == "AUTOREPORT_TEMP" and on and not self._autoreport:
                     self._autoreport = True
                     self.send_command(f"M155 S{max(1, round(self.settings.temperature_interval_s))}")
             case L.FirmwareError(text=text) | L.Message(text=text):
-                events.append(FirmwareSaid(text))
-        return events
+                self._events.append(FirmwareSaid(text))
 
-    def _on_ok(self, ok: L.Ok, now: float) -> list:
+    def _on_ok(self, ok: L.Ok) -> None:
         self.stats.oks += 1
-        events: list = []
-        if self.state == CONNECTING:
-            self._resync(now)
-            return events
         if ok.line is not None and self.settings.flow == "auto":
             self._advanced = True
         if self._advanced and ok.line is not None:
-            while self._in_flight and self._in_flight[0].n <= ok.line:
+            # Every line up to N was read; an unnumbered one at the head went before them.
+            while self._in_flight and (self._in_flight[0].n is None or self._in_flight[0].n <= ok.line):
                 self._pop_ack()
+        elif ok.report and any(f.m105 for f in self._in_flight):
+            # Only an executed M105 answers "ok T:", and lines run in order: the oldest M105
+            # in flight and every line before it are done, whether or not their oks came.
+            # This is where a count of oks that lost some lines up again.
+            while True:
+                f = self._pop_ack()
+                if f.m105:
+                    if f.n is not None:  # a numbered M105 ran, so every line before it was accepted
+                        self._confirmed = max(self._confirmed, f.n)
+                    break
         else:
             self._pop_ack()
-        if ok.report and self._m105_sent:
-            # Only an executed M105 answers "ok T:"; lines are accepted and run in order,
-            # so the oldest unanswered M105 and everything before it have run.
-            self._confirmed = max(self._confirmed, self._m105_sent.popleft())
-        if self.state == SYNCING:
+        if self.state == S.SYNCING:
             # The first ok answers the first M110; the second M110's ok (if the firmware
             # does not drop it as a duplicate) is counted like any other.
-            self.state = READY
+            self._transition("synced")
             self.send_command("M115")
-            events.append(Ready())
-        events += self._check_done()
-        return events
+            self._events.append(Ready())
+        self._check_done()
 
-    def _on_resend(self, n: int) -> list:
+    def _on_resend(self, n: int) -> None:
         self.stats.resend_requests += 1
         self._expect_resend_ok = True
-        # Marlin follows a resend request with ok; some firmwares do not. Learn which from
+        # Marlin 1.x follows a resend request with ok; Marlin 2 does not. Learn which from
         # what usually follows, and count the rejected line at once on the latter.
         not_ok, ok = self._resend_followers
         self._popped_at_resend = not_ok > ok
@@ -283,31 +412,32 @@ class HostProtocol:
             self._pop_ack()
         if n >= self._next_n or n < 1:
             self.stats.resend_requests_ignored += 1  # a line never sent: nothing to resend
-            return []
+            return
         if n == self._dup_line and self._dup_budget > 0:
             self._dup_budget -= 1  # the echo of a line already rewound over
             self.stats.resend_requests_ignored += 1
-            return []
+            return
         if n not in self._history:
-            return self._abort(f"the firmware asked for line {n}, which is older than the resend history "
-                               f"({self.settings.history_size} lines); stopping rather than send a wrong line")
+            self._abort(f"the firmware asked for line {n}, which is older than the resend history "
+                        f"({self.settings.history_size} lines); stopping rather than send a wrong line")
+            return
         count = self._resend_counts.get(n, 0) + 1
         self._resend_counts[n] = count
         if count > self.settings.max_resends_per_line:
-            return self._abort(f"line {n} was rejected {count - 1} times; the link is too noisy to go on")
+            self._abort(f"line {n} was rejected {count - 1} times; the link is too noisy to go on")
+            return
         self._dup_line = n
         self._dup_budget = max(0, self._sent_upto - n)
         self._resend_from = n
         self._sent_upto = n - 1
-        return []
 
     # -- bytes out -----------------------------------------------------------------------
 
     def data_to_send(self, now: float) -> bytes:
-        """Everything that may go on the wire now."""
+        """Everything that may go on the wire now: out-of-band bytes first, then numbered lines."""
         out = bytes(self._out)
         self._out.clear()
-        if self.state not in (SYNCING, READY, PRINTING):
+        if self.state not in _LINKED:
             return out
         chunks = [out]
         was_idle = not self._in_flight
@@ -315,46 +445,49 @@ class HostProtocol:
             item = self._next_line()
             if item is None:
                 break
-            n, command, data, job, resend = item
-            if not self._window_allows(len(data)):
+            kind, n, command, data = item
+            if not self._window_allows(len(data), kind):
                 break
-            self._commit(item)
+            job = self._commit(item)
             chunks.append(data)
-            long = L.is_long(command)
-            self._in_flight.append(_InFlight(n, len(data), long))
-            self._long_in_flight += long
+            entry = _InFlight(n, len(data), L.is_long(command), job, L.command_word(command) == "M105")
+            self._in_flight.append(entry)
+            self._long_in_flight += entry.long
             self._sent_upto = max(self._sent_upto, n)
             self.stats.bytes_sent += len(data)
-            if resend:
-                self.stats.resent += 1
         if was_idle and self._in_flight:
             self._t_rx = now  # the reply timer starts with the first line in flight
         return b"".join(chunks)
 
-    def _next_line(self):
-        """What would be sent next, (n, command, bytes, is_job, is_resend), without committing it."""
+    def _next_line(self) -> tuple[str, int, str, bytes] | None:
+        """What would be sent next, (kind, n, command, bytes), without committing it.
+
+        Kinds in order of precedence: resend, host, job.
+        """
         if self._resend_from is not None:
             n = self._resend_from
-            return (n, *self._history[n], False, True)
+            return "resend", n, *self._history[n][:2]
+        n = self._next_n
         if self._host_queue:
             cmd = self._host_queue[0]
-            return self._next_n, cmd, L.numbered(self._next_n, cmd), False, False
-        if self.state == PRINTING and self._job is not None:
+            return "host", n, cmd, L.numbered(n, cmd)
+        if self.state == S.PRINTING and self._job is not None:
             if self._job_peek is None:
                 self._job_peek = next(self._job, None)
                 if self._job_peek is None:
                     self._job = None
                     return None
-            return self._next_n, self._job_peek, L.numbered(self._next_n, self._job_peek), True, False
+            return "job", n, self._job_peek, L.numbered(n, self._job_peek)
         return None
 
-    def _commit(self, item) -> None:
-        n, command, data, job, resend = item
-        if L.command_word(command) == "M105":
-            self._m105_sent.append(n)
-        if resend:
+    def _commit(self, item: tuple[str, int, str, bytes]) -> bool:
+        """Account for a line about to go out; True when it is a job line."""
+        kind, n, command, data = item
+        if kind == "resend":
             self._resend_from = n + 1 if n + 1 < self._next_n else None
-            return
+            self.stats.resent += 1
+            return self._history[n][2]
+        job = kind == "job"
         if job:
             self._last_job_n = n
             self._job_peek = None
@@ -362,32 +495,41 @@ class HostProtocol:
             self.stats.job_lines_sent += 1
         else:
             self._host_queue.popleft()
-        self._history[n] = (command, data)
+        self._history[n] = (command, data, job)
         old = n - self.settings.history_size
         if old in self._history:
             del self._history[old]
             self._resend_counts.pop(old, None)
         self._next_n = n + 1
         self.stats.lines_sent += 1
+        return job
 
-    def _window_allows(self, size: int) -> bool:
+    def _window_allows(self, size: int, kind: str) -> bool:
+        """Room in the firmware's RX buffer, by the bytes of the lines in flight.
+
+        Every line leaves room for one poke. While a poke is unanswered the window is
+        held: only resends go (the firmware is answering, so they are due).
+        """
         if not self._in_flight:
             return True
-        if self.settings.flow == "stop_and_wait" or self.state == SYNCING:
+        if self.settings.flow == "stop_and_wait" or self.state == S.SYNCING:
+            return False
+        if self._poke is not None and kind != "resend":
             return False
         in_flight = sum(f.size for f in self._in_flight)
-        return in_flight + size <= self.settings.rx_buffer_bytes - 1
+        return in_flight + size + len(POKE) <= self.settings.rx_buffer_bytes - 1
 
     # -- timers ----------------------------------------------------------------------------
 
     def next_deadline(self) -> float | None:
         """When :meth:`poll` next has work to do, for the I/O loop's select timeout."""
+        if self.state == S.SYNCING:
+            return min(self._t_sync + self.settings.handshake_interval_s,
+                       self._t_sync_start + self.settings.connect_timeout_s)
         times = []
-        if self.state == CONNECTING and self._t_start is not None:
-            times.append(self._t_start + self.settings.connect_timeout_s)
-        if self._in_flight:
+        if self._in_flight and self.state in _LINKED:
             times.append(self._t_rx + self._timeout_now())
-        if self.state in (READY, PRINTING) and not self._autoreport:
+        if self.state in (S.READY, *_JOB_STATES) and not self._autoreport:
             times.append(self._t_temp + self.settings.temperature_interval_s)
         return min(times) if times else None
 
@@ -395,87 +537,122 @@ class HostProtocol:
         return self.settings.long_command_timeout_s if self._long_in_flight else self.settings.ok_timeout_s
 
     def poll(self, now: float) -> list:
-        """Run the timers: connect timeout, reply timeout, temperature polling."""
-        events: list = []
-        if self.state == CONNECTING and self._t_start is not None and now - self._t_start >= self.settings.connect_timeout_s:
-            self._resync(now)  # no 'start' (the board did not reset on open): resync anyway
-        if self._in_flight and now - self._t_rx >= self._timeout_now():
-            waited = now - self._t_rx
-            self._consecutive_timeouts += 1
-            self.stats.timeouts += 1
-            events.append(TimedOut(self._consecutive_timeouts, waited))
-            if self._consecutive_timeouts >= self.settings.max_timeouts:
-                events += self._abort(f"no reply from the firmware after {self._consecutive_timeouts} timeouts "
-                                      f"of {self._timeout_now():g} s", heaters_off=True)
-                self.state = CLOSED
-                return events
-            # Silence with lines in flight: their oks were lost. Count them as done and poke.
-            self._clear_in_flight()
-            if self.state == SYNCING:
-                self._resync(now)
-            else:
-                self.send_command("M105")
-            self._t_rx = now
-            events += self._check_done()
-        if self.state in (READY, PRINTING) and not self._autoreport and now - self._t_temp >= self.settings.temperature_interval_s:
+        """Run the timers: handshake repeats, reply timeout, temperature polling."""
+        if self.state == S.SYNCING:
+            self._poll_syncing(now)
+        elif self.state in _LINKED and self._in_flight and now - self._t_rx >= self._timeout_now():
+            self._timed_out(now)
+        if self.state in (S.READY, *_JOB_STATES) and not self._autoreport and \
+                now - self._t_temp >= self.settings.temperature_interval_s:
             self._t_temp = now
             if "M105" not in self._host_queue:
                 self.send_command("M105")
-        return events
+        return self._take_events()
+
+    def _poll_syncing(self, now: float) -> None:
+        if now - self._t_sync_start >= self.settings.connect_timeout_s:
+            self.abort_reason = (f"the firmware answered none of the M110 handshakes sent over "
+                                 f"{self.settings.connect_timeout_s:g} s; check the port and the baud rate")
+            self._transition("give_up")
+        elif now - self._t_sync >= self.settings.handshake_interval_s:
+            in_flight = sum(f.size for f in self._in_flight)
+            if in_flight + len(_HANDSHAKE) <= self.settings.rx_buffer_bytes - 1:
+                self._sync(now, fresh=False)  # unanswered handshakes stay counted: their oks may yet come
+            else:
+                self._t_sync = now  # a busy firmware holds them in its RX buffer: do not overfill it
+
+    def _timed_out(self, now: float) -> None:
+        waited = now - self._t_rx
+        self._consecutive_timeouts += 1
+        self.stats.timeouts += 1
+        self._events.append(TimedOut(self._consecutive_timeouts, waited))
+        if self._consecutive_timeouts >= self.settings.max_timeouts:
+            reason = (f"no reply from the firmware after {self._consecutive_timeouts} timeouts "
+                      f"of {self._timeout_now():g} s")
+            self._abort(reason, heaters_off=True)
+            self.abort_reason = reason
+            self._transition("give_up")
+            return
+        # Silence with lines in flight: their oks were lost, or the firmware has stopped
+        # reading. They stay counted (so nothing can overfill its buffer) until a poke
+        # tells which; while one poke is unanswered, another could only overfill it.
+        self._poke_now()
+        self._t_rx = now
 
     # -- helpers ---------------------------------------------------------------------------
 
-    def _resync(self, now: float) -> None:
-        """``N0 M110 N0`` twice: line numbers restart at 1 after it."""
-        self._clear_in_flight()
-        self._history.clear()
-        self._resend_counts.clear()
-        self._m105_sent.clear()
-        self._confirmed = self._last_job_n = 0
-        self._resend_from = None
-        self._dup_line, self._dup_budget = None, 0
-        self._next_n = 1
-        self._sent_upto = 0
-        self._host_queue.clear()
-        sync = L.numbered(0, "M110 N0")
-        self._out += sync + sync
-        self._in_flight.extend([_InFlight(0, len(sync), False)] * 2)
-        self.stats.bytes_sent += 2 * len(sync)
-        self.state = SYNCING
-        self._t_rx = now
+    def _sync(self, now: float, fresh: bool) -> None:
+        """Send the handshake, ``N0 M110 N0`` twice: line numbers restart at 1 after it.
 
-    def _pop_ack(self) -> None:
+        A fresh handshake (on connecting, or after a reboot) forgets every line: none of
+        them can be answered any more. A repeat keeps the handshakes still in flight.
+        """
+        if fresh:
+            self._clear_in_flight()
+            self._history.clear()
+            self._resend_counts.clear()
+            self._confirmed = self._last_job_n = 0
+            self._resend_from = None
+            self._dup_line, self._dup_budget = None, 0
+            self._next_n = 1
+            self._sent_upto = 0
+            self._host_queue.clear()
+            self._poke = None
+        self._out += _HANDSHAKE
+        self._in_flight.extend([_InFlight(0, len(_SYNC)), _InFlight(0, len(_SYNC))])
+        self.stats.bytes_sent += len(_HANDSHAKE)
+        self._t_sync = self._t_rx = now
+
+    def _poke_now(self) -> None:
+        """Send an M105 poke, unless one is unanswered; the window holds until it is answered.
+
+        The poke is unnumbered: the firmware takes it even while it waits for a resend, and
+        its ``ok T:`` comes only once every line before it has been read, so it tells which
+        lines in flight are done whatever their oks did. Every line leaves room for it.
+        """
+        if self._poke is not None:
+            return  # a second poke into a firmware that has stopped reading could overfill it
+        self._out += POKE
+        self._poke = _InFlight(None, len(POKE), m105=True)
+        self._in_flight.append(self._poke)
+        self.stats.pokes += 1
+        self.stats.bytes_sent += len(POKE)
+
+    def _pop_ack(self) -> _InFlight | None:
         if not self._in_flight:
-            return
+            return None
         f = self._in_flight.popleft()
         if f.long:
             self._long_in_flight -= 1
+        if f is self._poke:
+            self._poke = None
+        return f
 
     def _clear_in_flight(self) -> None:
         self._in_flight.clear()
         self._long_in_flight = 0
 
-    def _check_done(self) -> list:
-        if not (self.state == PRINTING and self._job is None and self._job_peek is None and not self._in_flight
+    def _check_done(self) -> None:
+        if not (self.state == S.PRINTING and self._job is None and self._job_peek is None and not self._in_flight
                 and self._resend_from is None):
-            return []
+            return
         if self._confirmed >= self._last_job_n:
-            self.state = READY
-            return [JobFinished(self._job_count)]
+            self._transition("job_done")
+            self._events.append(JobFinished(self._job_count))
+            return
         # Every ok is in, but an ok also follows a rejected line whose resend request may
         # have been lost, and ADVANCED_OK acks lines when read, not run: prove the last
         # line ran with an M105 sent after it.
         if "M105" not in self._host_queue:
             self.send_command("M105")
-        return []
 
-    def _abort(self, reason: str, heaters_off: bool = True) -> list:
-        if self.state != PRINTING:
-            return []
+    def _abort(self, reason: str, heaters_off: bool = True) -> None:
+        if self.state not in _JOB_STATES:
+            return
         self._job = None
         self._job_peek = None
         self.abort_reason = reason
-        self.state = READY
+        self._transition("abort")
         if heaters_off:
-            self._out += b"M104 S0\nM140 S0\n"  # unnumbered: accepted whatever the line count
-        return [JobAborted(reason)]
+            self._out += _HEATERS_OFF
+        self._events.append(JobAborted(reason))

@@ -4,7 +4,11 @@ It applies Marlin's line rules (line numbers, checksums, M110, duplicate drop), 
 incoming bytes at the baud rate into a bounded RX buffer (overflowing bytes are lost, as on
 the real UART), moves lines into a BUFSIZE command queue, runs moves through a planner of
 timed blocks, heats with a simple model, and injects the faults its settings ask for. It
-records every command it executes, in order.
+records every command it executes, in order, and counts every fault it injects, so that a
+test can show its faults happened.
+
+It shares nothing with the host but the line format: it does not import the host's code,
+so a mistake there cannot hide the same mistake here.
 """
 
 from __future__ import annotations
@@ -14,9 +18,9 @@ import random
 import re
 from collections import deque
 from dataclasses import dataclass, fields
+from functools import reduce
+from operator import xor
 from urllib.parse import parse_qsl
-
-from ..gcode.lines import checksum
 
 
 @dataclass
@@ -41,6 +45,7 @@ class MockSettings:
     emergency_parser: bool = False
     wait_after: float = 0.0  # say "wait" after this long idle (0: never)
     boot_s: float = 0.1  # from the host opening the port (DTR reset) to 'start'
+    reset_on_open: bool = True  # False: a board with native USB, which neither reboots nor says anything on open
     dedupe: bool = True  # silently drop a line whose N is the last N or the one before
     seed: int = 0
 
@@ -62,6 +67,8 @@ class MockSettings:
 
 
 _BANNER = "start\necho:Marlin (arxeld mock)\n"
+# Marlin's emergency parser acts on these at the start of a line as the bytes arrive.
+_EMERGENCY = re.compile(rb"^\s*(?:N\d+\s*)?(M108|M112|M410)(?!\d)")
 _WORD = re.compile(r"([A-Z])\s*(-?\d*\.?\d+)")
 LONG_WAITS_FOR_PLANNER = {"G4", "G28", "M400", "M109", "M190"}
 _KNOWN = {"M104", "M140", "M105", "M155", "M115", "M112", "G90", "G91", "G92", "M110", "M108", "M410", "M82", "M83",
@@ -76,12 +83,25 @@ class MockMarlin:
         self.overruns = 0
         self.corrupted_rx = 0
         self.corrupted_tx = 0
+        self.dropped_oks = 0
+        self.resends_without_ok = 0
+        self.stalls = 0
+        self.resets = 0
+        self.emergency: list[str] = []  # commands the emergency parser acted on, as the bytes arrived
+        self._ep_line = b""
         self.disconnected = False
         self._start_at: float | None = None
         self._boot(now=0.0, announce=False)
 
     def host_opened(self, now: float) -> None:
-        """The host opened the port: like an Arduino's DTR auto-reset, reboot and say 'start'."""
+        """The host opened the port: like an Arduino's DTR auto-reset, reboot and say 'start'.
+
+        With ``reset_on_open=0`` nothing happens, as on boards with native USB: the firmware
+        keeps running, with the line number of the last session.
+        """
+        if not self.s.reset_on_open:
+            return
+        self.resets += 1
         self._boot(now, announce=False)
         self._start_at = now + self.s.boot_s
 
@@ -216,9 +236,28 @@ class MockMarlin:
             self.overruns += len(rest)
         else:
             self.rx += chunk
-        if self.s.emergency_parser and b"M112" in self.rx:
-            self._halt()
+        if self.s.emergency_parser:
+            self._emergency_parse(chunk, now)
         return True
+
+    def _emergency_parse(self, chunk: bytes, now: float) -> None:
+        """Act on M108, M112 and M410 ahead of the queue: as the bytes arrive with the
+        emergency parser (whether the RX buffer has room or not), else as the line is read."""
+        *complete, self._ep_line = (self._ep_line + bytes(chunk)).split(b"\n")
+        self._ep_line = self._ep_line[-16:]
+        for line in complete:
+            m = _EMERGENCY.match(line)
+            if not m or self.halted:
+                continue
+            word = m.group(1).decode()
+            self.emergency.append(word)
+            if word == "M112":
+                self._halt()
+            elif word == "M108" and self.current and self.current[0] in ("M109", "M190"):
+                self.current = (self.current[0], now)  # stop waiting for the heater
+            elif word == "M410":
+                self.planner.clear()  # quickstop: every planned move is dropped
+                self.planner_clock = now
 
     def _corrupt(self, chunk: bytearray, rate: float, noise_in_line: int) -> tuple[int, int]:
         """Flip bytes at ``rate``, at most ``corrupt_max_per_line`` per line.
@@ -256,6 +295,8 @@ class MockMarlin:
         self._say(f"Error:{error}, Last Line: {self.last_n}\nResend: {self.last_n + 1}\n")
         if self.s.resend_ok:
             self._say("ok\n")
+        else:
+            self.resends_without_ok += 1
 
     def _read_line(self, raw: bytes, now: float) -> None:
         text = raw.decode("latin-1").strip().strip("\x00")
@@ -276,13 +317,15 @@ class MockMarlin:
             if star < 0:
                 return self._resend("No Checksum with line number")
             try:
-                ok = int(text[star + 1:]) == checksum(text[:star].encode("latin-1"))
+                # Marlin's checksum, computed here on its own: the XOR of every byte before the '*'.
+                ok = int(text[star + 1:]) == reduce(xor, text[:star].encode("latin-1"), 0)
             except ValueError:
                 ok = False
             if not ok:
                 return self._resend("checksum mismatch")
             if self.s.reset_at and n == self.s.reset_at:
                 self.s.reset_at = 0
+                self.resets += 1
                 return self._boot(now, announce=True)
             if self.s.disconnect_at and n == self.s.disconnect_at:
                 self.disconnected = True
@@ -296,10 +339,17 @@ class MockMarlin:
             if "*" in text:
                 return self._resend("No Line Number with checksum")
             command = text
+        if not self.s.emergency_parser:
+            # Without the emergency parser Marlin acts on these as it reads the line, ahead
+            # of the command queue ("Process critical commands early", gcode/queue.cpp).
+            self._emergency_parse(command.encode("latin-1") + b"\n", now)
+            if self.halted:
+                return
         self.queue.append(command)
 
     def _ok(self) -> None:
         if self.s.drop_ok and self.rng.random() < self.s.drop_ok:
+            self.dropped_oks += 1
             return
         if self.s.advanced_ok:
             self._say(f"ok N{self.last_n} P{self.s.block_buffer - len(self.planner)} "
@@ -373,6 +423,7 @@ class MockMarlin:
         if self.s.stall_at and self.last_n >= self.s.stall_at:
             self.s.stall_at = 0
             self.stall_until = now + self.s.stall_s
+            self.stalls += 1
 
     def _move(self, args: dict, now: float) -> None:
         if "F" in args:
@@ -399,11 +450,17 @@ class MockMarlin:
             self.autoreport_s = args.get("S", 0.0) if self.s.autoreport else 0.0
             self.next_report = 0.0
         elif word == "M115":
-            self._say("FIRMWARE_NAME:Marlin arxeld-mock PROTOCOL_VERSION:1.0 MACHINE_TYPE:delta EXTRUDER_COUNT:1\n"
+            # The form of Marlin 2's M115 (gcode/host/M115.cpp): one line of fields, then one
+            # "Cap:" line per capability.
+            self._say("FIRMWARE_NAME:Marlin 2.1.2 (arxeld mock) SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin "
+                      "PROTOCOL_VERSION:1.0 MACHINE_TYPE:Delta EXTRUDER_COUNT:1\n"
+                      "Cap:SERIAL_XON_XOFF:0\n"
                       f"Cap:AUTOREPORT_TEMP:{int(self.s.autoreport)}\n"
                       f"Cap:EMERGENCY_PARSER:{int(self.s.emergency_parser)}\nCap:BUSY_PROTOCOL:1\n")
         elif word == "M112":
             self._halt()
+        elif word == "M410":
+            self.planner.clear()
         elif word == "G90":
             self.relative = False
         elif word == "G91":
