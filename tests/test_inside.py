@@ -50,7 +50,7 @@ def test_messy_ulna_agrees_with_winding_number(resolution):
     ours, _ = _ours(mesh, resolution, shape)
     ref = _reference(mesh, resolution, shape)
     assert ref.sum() > 100
-    assert (ours == ref).mean() >= 0.995
+    assert np.array_equal(ours, ref)  # exact: the six-ray vote and the winding-number tie-break agree everywhere
 
 
 def test_grid_aligned_box_ties_are_consistent():

@@ -13,6 +13,8 @@ import pytest
 
 from arxeld.errors import ArxelError
 from arxeld.gcode.protocol import LinkSettings
+from arxeld.mock.firmware import MockSettings
+from arxeld.mock.server import MockServer
 from arxeld.serial_link import SerialLink, open_port
 
 from conftest import run_cli
@@ -21,18 +23,31 @@ from simulate import moves
 HOST_COMMANDS = ("M105", "M110", "M115", "M155")
 
 
-def stream(query: str, job, linger: float = 0.0, **link):
-    """Stream ``job`` to a fresh mock; keep the port open ``linger`` s so that last words land."""
+def stream(query: str, job, until=None, **link):
+    """Stream ``job`` to a fresh mock; keep the port open until ``until(server)`` holds, so that last words land."""
     port = open_port(f"mock://?{query}", 250000)
     server = port.server
     result = SerialLink(port, LinkSettings(**link)).run_job(job)
-    time.sleep(linger)
+    if until is not None:
+        poll_until(lambda: until(server))
     port.close()
     return result, server
 
 
+def poll_until(condition, timeout: float = 10.0, every: float = 0.01):
+    """Wait for something observable instead of sleeping a guessed time; fail if it never comes."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(every)
+
+
 def job_commands(server):
     return [c for c in server.executed if not c.startswith(HOST_COMMANDS)]
+
+
+def moves_of(server):
+    return [c for c in server.executed if c.startswith("G1")]
 
 
 def test_clean_stream_runs_every_line_once_in_order():
@@ -55,10 +70,17 @@ def test_faults_through_a_real_tty(faults):
     result, server = stream(f"baud=1000000&speedup=1000&seed=5&{faults}", job, ok_timeout_s=0.3)
     assert result.finished, result.reason
     assert job_commands(server) == job
-    if "corrupt_rx" in faults:  # the faults really happened
-        assert server.firmware.corrupted_rx > 0 and result.stats.resend_requests > 0
+    fw = server.firmware
+    assert fw.overruns == 0  # faults or not, the window never overfilled the RX buffer
+    # The faults really happened.
+    if "corrupt_rx" in faults:
+        assert fw.corrupted_rx > 0 and result.stats.resend_requests > 0
     if "corrupt_tx" in faults:
-        assert server.firmware.corrupted_tx > 0
+        assert fw.corrupted_tx > 0
+    if "drop_ok" in faults:
+        assert fw.dropped_oks > 0
+    if "resend_ok=0" in faults:
+        assert fw.resends_without_ok > 0
 
 
 def test_busy_long_commands_through_a_real_tty():
@@ -67,11 +89,14 @@ def test_busy_long_commands_through_a_real_tty():
     assert result.finished, result.reason
     assert job_commands(server) == job
     assert result.stats.timeouts == 0
+    assert server.firmware.overruns == 0
 
 
 def test_firmware_reset_mid_job_aborts_and_turns_the_heaters_off():
-    result, server = stream("baud=1000000&speedup=1000&reset_at=300", moves(1000), linger=0.3)
+    result, server = stream("baud=1000000&speedup=1000&reset_at=300", moves(1000),
+                            until=lambda server: "M140 S0" in server.executed)
     assert not result.finished and "restarted" in result.reason
+    assert server.firmware.resets == 2  # on open, and the injected one
     last_move = max(i for i, c in enumerate(server.executed) if c.startswith("G1"))
     assert server.executed[last_move + 1:last_move + 3] == ["M104 S0", "M140 S0"], server.executed[-6:]
     assert len([c for c in job_commands(server) if c.startswith("G1")]) < 300
@@ -83,17 +108,33 @@ def test_disconnect_mid_job_ends_with_a_clear_reason():
     assert "serial port lost" in result.reason
 
 
-def test_stall_is_survived_by_timeouts_and_pokes():
+def test_stall_holds_the_window_with_zero_overruns():
     job = moves(600)
-    result, server = stream("baud=1000000&speedup=1000&stall_at=200&stall_s=1.2", job, ok_timeout_s=0.4, max_timeouts=6)
+    result, server = stream("baud=250000&speedup=1000&stall_at=200&stall_s=1.2", job, ok_timeout_s=0.4, max_timeouts=6)
     assert result.finished, result.reason
-    assert result.stats.timeouts >= 1
+    assert server.firmware.stalls == 1 and result.stats.timeouts >= 2 and result.stats.pokes >= 1
+    # The lines in flight stayed counted through the silence: nothing was pushed into the
+    # full buffer, and the late oks freed the lines they belonged to.
+    assert server.firmware.overruns == 0
+    assert job_commands(server) == job  # every line exactly once, in order
+
+
+def test_lost_oks_and_a_stall_together():
+    job = moves(600)
+    result, server = stream("baud=250000&speedup=1000&seed=3&drop_ok=0.02&stall_at=300&stall_s=1.0", job,
+                            ok_timeout_s=0.3, max_timeouts=6)
+    assert result.finished, result.reason
+    fw = server.firmware
+    assert fw.stalls == 1 and fw.dropped_oks > 0 and result.stats.pokes >= 1
+    assert fw.overruns == 0
     assert job_commands(server) == job
 
 
 def test_printer_that_never_answers_is_given_up_on():
-    result, _ = stream("baud=1000000&speedup=1000&stall_at=100&stall_s=60", moves(600), ok_timeout_s=0.2, max_timeouts=3)
+    result, server = stream("baud=1000000&speedup=1000&stall_at=100&stall_s=60", moves(600), ok_timeout_s=0.2,
+                            max_timeouts=3)
     assert not result.finished and "3 timeouts" in result.reason
+    assert server.firmware.stalls == 1 and server.firmware.overruns == 0
 
 
 def test_emergency_stop_from_another_thread_halts_the_firmware():
@@ -107,7 +148,7 @@ def test_emergency_stop_from_another_thread_halts_the_firmware():
     timer.join()
     port.close()
     assert not result.finished and "emergency stop" in result.reason
-    assert server.firmware.halted
+    assert server.firmware.halted and "M112" in server.firmware.emergency  # the parser acted as the bytes came
     assert len([c for c in server.executed if c.startswith("G1")]) < 100
 
 
@@ -165,6 +206,7 @@ def test_soak_12500_lines_exactly_once(faults):
     result, server = stream(f"baud=250000&speedup=1000&seed=7&{faults}", job, ok_timeout_s=0.5)
     assert result.finished, result.reason
     assert job_commands(server) == job
+    assert server.firmware.overruns == 0
 
 
 def test_bundled_bringup_example_streams(tmp_path):
@@ -181,3 +223,126 @@ def test_send_cli_aborted_job_is_one_line_and_exit_1(tmp_path):
     result = run_cli("send", g, "--port", "mock://?speedup=1000&baud=1000000&reset_at=100")
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert "job aborted: the firmware restarted mid-job" in result.stderr.splitlines()[-1]
+
+
+# --- connecting ------------------------------------------------------------------------------
+
+def _run_on(server: MockServer, job, **link):
+    port = open_port(server.path, 250000)
+    try:
+        return SerialLink(port, LinkSettings(**link)).run_job(job)
+    finally:
+        port.close()
+
+
+def test_board_that_does_not_reset_on_open_connects_at_once():
+    # Native USB: nothing is printed on open, and the firmware keeps the line number of
+    # the session before (here a first job), so only the handshake can resynchronise it.
+    server = MockServer(MockSettings(baud=1000000, speedup=1000, reset_on_open=False)).start()
+    try:
+        first = _run_on(server, moves(100))
+        assert first.finished, first.reason
+        assert server.firmware.last_n > 100
+        second = _run_on(server, moves(200, 100))
+        assert second.finished, second.reason
+        assert second.connect_seconds < 0.5 and first.connect_seconds < 0.5
+        assert server.firmware.resets == 0 and server.firmware.overruns == 0
+        assert moves_of(server) == moves(300)
+    finally:
+        server.stop()
+
+
+def test_board_that_resets_on_open_is_synchronised_after_its_start():
+    # A bootloader delay: the handshakes sent meanwhile are lost; 'start' brings a new one.
+    result, server = stream("baud=1000000&speedup=1000&boot_s=1.2", moves(200), handshake_interval_s=1.0)
+    assert result.finished, result.reason
+    assert server.firmware.resets == 1
+    assert 1.2 <= result.connect_seconds < 1.7
+    assert job_commands(server) == moves(200)
+
+
+def test_firmware_that_takes_a_line_at_a_time():
+    # One command slot and an RX buffer of about two lines: the window still never overfills it.
+    job = moves(300)
+    result, server = stream("baud=250000&speedup=1000&bufsize=1&rx_buffer=64&reset_on_open=0", job,
+                            rx_buffer_bytes=64)
+    assert result.finished, result.reason
+    assert result.connect_seconds < 0.5
+    assert server.firmware.overruns == 0
+    assert job_commands(server) == job
+
+
+# --- live controls: pause, resume, status, out-of-band commands -----------------------------------
+
+def _slow_job(n: int) -> list[str]:
+    return [f"G1 X{i % 2 * 20} Y{i % 3} F12000" for i in range(n)]
+
+
+def test_pause_stops_the_firmware_and_resume_completes_every_line_once():
+    job = _slow_job(300)
+    port = open_port("mock://?baud=250000&speedup=20&emergency_parser=1", 250000)
+    server = port.server
+    link = SerialLink(port, LinkSettings())
+    results = []
+    runner = threading.Thread(target=lambda: results.append(link.run_job(iter(job), total=len(job))))
+    runner.start()
+    try:
+        poll_until(lambda: len(moves_of(server)) >= 30)
+        link.pause()
+        status = link.status()
+        assert status["state"] == "paused" and status["paused"] is True
+        # The lines in flight drain, then the firmware's log stops growing.
+        poll_until(lambda: link.status()["job"]["acknowledged"] == link.status()["job"]["sent"])
+        poll_until(lambda: len(moves_of(server)) == link.status()["job"]["sent"])
+        held = len(moves_of(server))
+        time.sleep(0.5)  # the gap between the two looks at the log
+        assert len(moves_of(server)) == held < len(job)
+        status = link.status()
+        assert status["job"] == {"acknowledged": held, "sent": held, "total": len(job)}
+        assert status["firmware"]["name"] == "Marlin 2.1.2 (arxeld mock)"
+        assert status["firmware"]["capabilities"]["EMERGENCY_PARSER"] is True
+        assert status["firmware"]["capabilities"]["AUTOREPORT_TEMP"] is True
+        assert set(status["temperatures"]) == {"hotend", "bed"}
+        assert status["temperatures"]["hotend"]["target"] == 0.0
+        link.resume()
+        runner.join(timeout=60)
+        assert results and results[0].finished, results and results[0].reason
+        assert moves_of(server) == job  # every line exactly once, in order, across the pause
+        assert link.status()["state"] == "ready" and link.status()["job"]["acknowledged"] == len(job)
+    finally:
+        link.cancel()
+        runner.join(timeout=10)
+        port.close()
+
+
+def test_temperatures_and_targets_by_m105_polling():
+    port = open_port("mock://?baud=1000000&speedup=50&autoreport=0", 250000)
+    server = port.server
+    link = SerialLink(port, LinkSettings(temperature_interval_s=0.2))
+    result = link.run_job(["M104 S180", "M140 S50"] + _slow_job(200))
+    port.close()
+    assert result.finished, result.reason
+    assert server.executed.count("M105") >= 2  # polled, not autoreported
+    temps = link.status()["temperatures"]
+    assert temps["hotend"]["target"] == 180.0 and temps["bed"]["target"] == 50.0
+    assert temps["hotend"]["actual"] > 21.0
+
+
+@pytest.mark.parametrize("parser", [True, False])
+def test_m108_breaks_a_heating_wait(parser):
+    port = open_port(f"mock://?baud=250000&speedup=1&busy_interval=0.5&emergency_parser={int(parser)}", 250000)
+    server = port.server
+    link = SerialLink(port, LinkSettings())
+    results = []
+    runner = threading.Thread(target=lambda: results.append(link.run_job(["M109 S200", "G1 X5 F6000"])))
+    runner.start()
+    try:
+        poll_until(lambda: "M109 S200" in server.executed)  # heating for 90 s
+        link.send_command("M108")
+        runner.join(timeout=10)
+        assert results and results[0].finished, results and results[0].reason
+        assert "M108" in server.firmware.emergency and "G1 X5 F6000" in server.executed
+    finally:
+        link.cancel()
+        runner.join(timeout=10)
+        port.close()

@@ -15,12 +15,41 @@ SYNC = b"N0 M110 N0*125\n"
 
 # --- lines ---------------------------------------------------------------------------------
 
-def test_checksum_and_line_format():
-    assert L.numbered(0, "M110 N0") == SYNC
-    line = L.numbered(12, "G1 X1.5 Y2")
-    body, cs = line[:-1].rsplit(b"*", 1)
-    assert int(cs) == L.checksum(body) and body == b"N12 G1 X1.5 Y2"
+# Checksums from the definition, "the XOR of every byte before the *", and from public
+# pages; literals, so that a wrong checksum function cannot agree with itself.
+PUBLISHED_CHECKSUMS = [
+    # By hand: N 4E ^ 0 30 ^ ' ' 20 ^ M 4D ^ 1 31 ^ 1 31 ^ 0 30 ^ ' ' 20 ^ N 4E ^ 0 30 = 0x7D.
+    ("N0 M110 N0", 125),
+    # By hand: N 4E ^ 3 33 ^ ' ' 20 ^ T 54 ^ 0 30 = 0x39; also the RepRap wiki's G-code page example "N3 T0*57".
+    ("N3 T0", 57),
+    # https://3dprinting.stackexchange.com/questions/3118 (a host's log: "N0 M106*36", "N1 G28*18", "N2 M107*39").
+    ("N0 M106", 36),
+    ("N1 G28", 18),
+    ("N2 M107", 39),
+    # https://hubs.com/talk/t/error-message-bed-heater-doesnt-exist/7401/2, worked byte by byte there.
+    ("N10 G92 X0 Y0 Z0 A0 B0", 107),
+]
+
+
+@pytest.mark.parametrize("body, cs", PUBLISHED_CHECKSUMS)
+def test_checksum_matches_published_values(body, cs):
+    assert L.checksum(body.encode()) == cs
+    n, command = body[1:].split(" ", 1)
+    assert L.numbered(int(n), command) == f"{body}*{cs}\n".encode()
+
+
+def test_line_format_and_comments():
+    assert L.numbered(0, "M110 N0") == SYNC == b"N0 M110 N0*125\n"
     assert L.clean("  G1 X1 ; travel ") == "G1 X1" and L.clean("; only a comment") == ""
+
+
+def test_too_long_lines_counts_the_numbered_line_against_max_cmd_size():
+    fits = "M117 " + "a" * 76  # 81 bytes + "N99999999 " + "*255\n" = 96
+    assert len(f"N99999999 {fits}*255\n") == 96
+    text = ["G28", "; a comment " + "x" * 200, "", fits + "   ; comment", fits + "b", "G1 X1"]
+    assert list(L.too_long_lines(text, 96)) == [(5, 97)]
+    assert list(L.too_long_lines(iter(["G1 " + "X1 " * 40]), 96)) == [(1, 137)]
+    assert list(L.too_long_lines(text, 200)) == []
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -47,6 +76,10 @@ def test_checksum_and_line_format():
     ("Cap:AUTOREPORT_TEMP:1", [L.Capability("AUTOREPORT_TEMP", True)]),
     ("Cap:EMERGENCY_PARSER:0", [L.Capability("EMERGENCY_PARSER", False)]),
     ("echo:Unknown command: \"G999\"", [L.Message("echo:Unknown command: \"G999\"")]),
+    ("FIRMWARE_NAME:Marlin 2.1.2 (Jan 1 2024) SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin PROTOCOL_VERSION:1.0 "
+     "MACHINE_TYPE:Delta EXTRUDER_COUNT:1",
+     [L.FirmwareInfo({"FIRMWARE_NAME": "Marlin 2.1.2 (Jan 1 2024)", "SOURCE_CODE_URL": "github.com/MarlinFirmware/Marlin",
+                      "PROTOCOL_VERSION": "1.0", "MACHINE_TYPE": "Delta", "EXTRUDER_COUNT": "1"})]),
     ("", []),
     ("o\x97", [L.Message("o\x97")]),
 ])
@@ -340,13 +373,14 @@ def test_wait_holds_the_window_and_a_poke_tells_which_lines_are_done():
 
 
 def test_late_oks_after_a_stall_free_the_right_lines_and_never_overfill():
-    host, first = _printing(n_lines=100, ok_timeout_s=1.0, rx_buffer_bytes=128)
+    host, first = _printing(n_lines=100, ok_timeout_s=1.0, rx_buffer_bytes=95)
     in_flight = sum(f.size for f in host._in_flight)
     events = host.poll(1.0)  # the firmware stopped reading: silence
     assert events == [TimedOut(1, 1.0)]
-    assert host.data_to_send(1.0) == POKE and in_flight + len(POKE) <= 127
+    assert host.data_to_send(1.0) == POKE and in_flight + len(POKE) <= 94
     host.poll(2.0)
-    assert host.data_to_send(2.0) == b""  # one poke at a time: a second could overfill a full buffer
+    # A second poke would fit only if the firmware had read something; silence cannot say so.
+    assert in_flight + 2 * len(POKE) > 94 and host.data_to_send(2.0) == b""
     # The stall ends: the oks come late, one per line, then the poke's "ok T:".
     host.receive_data(b"ok\n", 2.5)
     assert [f.n for f in host._in_flight][:2] == first[1:3]
@@ -363,6 +397,77 @@ def test_a_poke_answer_resynchronises_a_count_that_lost_oks():
     # Every line ran but its ok was lost: only the poke answers.
     host.receive_data(TEMP_OK, 1.1)
     assert not host._in_flight and sent_lines(host.data_to_send(1.1))[0] == first[-1] + 1
+
+
+def test_a_poke_lost_to_noise_is_replaced():
+    host, first = _printing(n_lines=100, ok_timeout_s=1.0)
+    host.poll(1.0)
+    assert host.data_to_send(1.0) == POKE
+    host.receive_data(b"ok\n" + b"o\x83\n", 1.2)  # one late ok; the poke's reply is garbage
+    host.poll(2.2)
+    assert host.data_to_send(2.2) == POKE  # the firmware was talking, so the first poke is gone
+    host.receive_data(TEMP_OK, 2.3)
+    assert not host._in_flight and sent_lines(host.data_to_send(2.3))[0] == first[-1] + 1
+
+
+def test_a_poke_is_answered_while_a_resend_waits_for_room():
+    # The oks of two lines were lost, then a line was rejected: its resend cannot fit
+    # behind the lines still counted. The unnumbered poke is taken all the same.
+    host = ready_host(rx_buffer_bytes=100, ok_timeout_s=1.0)
+    host.start_job(moves(20), 0.0)
+    first = sent_lines(host.data_to_send(0.0))
+    assert len(first) == 3
+    # A firmware that sends no ok after a resend request (Marlin 2).
+    host.receive_data(b"Error:checksum mismatch, Last Line: %d\nResend: %d\n" % (first[-1] - 1, first[-1]), 0.1)
+    assert host.data_to_send(0.1) == b""  # no room for the resend
+    host.poll(1.1)
+    assert host.data_to_send(1.1) == POKE
+    host.receive_data(TEMP_OK, 1.2)
+    assert sent_lines(host.data_to_send(1.2))[0] == first[-1]  # the resend goes now
+
+
+# --- live controls -------------------------------------------------------------------------
+
+def test_pause_stops_job_lines_at_a_line_boundary_and_resume_goes_on():
+    host, first = _printing(n_lines=20)
+    assert host.pause() == [StateChanged(LinkState.PRINTING, LinkState.PAUSED)]
+    host.receive_data(b"ok\n" * len(first), 0.1)
+    host.send_command("M117 paused")
+    assert host.data_to_send(0.1) == L.numbered(first[-1] + 1, "M117 paused")  # host commands still go
+    assert host.job_progress() == (len(first), len(first))
+    host.receive_data(b"ok\n", 0.2)
+    assert host.data_to_send(0.2) == b""  # no job line while paused
+    host.resume()
+    assert sent_lines(host.data_to_send(0.3))[0] == first[-1] + 2
+
+
+def test_job_progress_counts_lines_in_flight_and_due_for_resend_as_not_acknowledged():
+    host, first = _printing(n_lines=20)
+    assert host.job_progress() == (0, len(first))
+    host.receive_data(b"ok\n", 0.1)
+    assert host.job_progress() == (1, len(first))
+    host.receive_data(b"Error:checksum mismatch, Last Line: %d\nResend: %d\nok\n" % (first[0], first[1]), 0.2)
+    assert host.job_progress() == (1, len(first))  # the rejected line's ok freed bytes, not the line
+
+
+@pytest.mark.parametrize("parser", [True, False])
+def test_m108_and_m410_go_out_of_band_only_with_the_emergency_parser(parser):
+    host = HostProtocol(LinkSettings())
+    host.connect(0.0)
+    host.data_to_send(0.0)
+    host.receive_data(b"ok\nok\n", 0.0)
+    host.data_to_send(0.0)
+    host.receive_data(b"Cap:EMERGENCY_PARSER:%d\nCap:AUTOREPORT_TEMP:0\nok\n" % parser, 0.0)
+    host.start_job(moves(50), 0.0)
+    first = sent_lines(host.data_to_send(0.0))  # the window is full
+    host.send_command("M108")
+    host.send_command("M410")
+    if parser:
+        assert host.data_to_send(0.1) == b"M108\nM410\n"  # at once, ahead of every line not yet sent
+    else:
+        assert host.data_to_send(0.1) == b""  # they wait their turn
+        host.receive_data(b"ok\n" * len(first), 0.2)
+        assert host.data_to_send(0.2).startswith(L.numbered(first[-1] + 1, "M108") + L.numbered(first[-1] + 2, "M410"))
 
 
 # --- resets, halts, emergency stop ---------------------------------------------------------------
@@ -454,7 +559,7 @@ def test_same_bytes_split_at_any_set_of_offsets(cuts):
     {"drop_ok": 0.01},
     {"resend_ok": False, "corrupt_rx": 2e-3},
     {"advanced_ok": True, "drop_ok": 0.02, "corrupt_rx": 1e-3},
-    {"corrupt_rx": 1e-4, "corrupt_tx": 1e-4, "corrupt_max_per_line": 0},
+    {"corrupt_rx": 1e-4, "corrupt_tx": 1e-3, "corrupt_max_per_line": 0},  # a merged reply only loses an ok
     {"wait_after": 0.2, "drop_ok": 0.05},
 ])
 def test_every_line_runs_exactly_once_in_order(faults):
@@ -462,6 +567,20 @@ def test_every_line_runs_exactly_once_in_order(faults):
     host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=11, **faults))
     assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
     assert executed_moves(fw) == job
+    assert fw.overruns == 0
+    assert_faults_happened(fw, MockSettings(**faults))
+
+
+def assert_faults_happened(fw, asked: MockSettings):
+    """A fault test that injected nothing would pass for the wrong reason."""
+    if asked.corrupt_rx:
+        assert fw.corrupted_rx > 0
+    if asked.corrupt_tx:
+        assert fw.corrupted_tx > 0
+    if asked.drop_ok:
+        assert fw.dropped_oks > 0
+    if not asked.resend_ok:
+        assert fw.resends_without_ok > 0
 
 
 @settings(max_examples=15, deadline=None)
@@ -473,6 +592,7 @@ def test_exactly_once_under_random_faults(seed, rx, tx, drop, resend_ok, advance
                                                      drop_ok=drop, resend_ok=resend_ok, advanced_ok=advanced))
     assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
     assert executed_moves(fw) == job
+    assert fw.overruns == 0
 
 
 def test_long_commands_with_busy_in_virtual_time():
@@ -481,4 +601,5 @@ def test_long_commands_with_busy_in_virtual_time():
                                    LinkSettings(ok_timeout_s=0.5))
     assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
     assert host.stats.timeouts == 0  # heating for 18 s and homing are not timeouts
+    assert fw.overruns == 0
     assert [c for c in fw.executed if not c.startswith(("M105", "M115", "M110", "M155"))] == job

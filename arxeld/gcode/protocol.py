@@ -190,6 +190,7 @@ class HostProtocol:
         self._resend_followers = [0, 0]  # replies right after a resend request: [not ok, ok]
         self._advanced = False
         self._poke: _InFlight | None = None  # the M105 poke in flight; the window is held until it is answered
+        self._replied_since_poke = False
         self._t_sync = 0.0  # when the handshake was last sent
         self._t_sync_start = 0.0  # when the current handshake attempt began
         self._t_rx = 0.0
@@ -334,6 +335,7 @@ class HostProtocol:
             # arrive whatever happens to oks, so they do not count.
             self._t_rx = now
             self._consecutive_timeouts = 0
+            self._replied_since_poke = True
         match reply:
             case L.Ok():
                 self._on_ok(reply)
@@ -575,7 +577,11 @@ class HostProtocol:
             return
         # Silence with lines in flight: their oks were lost, or the firmware has stopped
         # reading. They stay counted (so nothing can overfill its buffer) until a poke
-        # tells which; while one poke is unanswered, another could only overfill it.
+        # tells which.
+        if self._poke is not None and self._replied_since_poke:
+            # Answered around but not itself: noise took the poke or its reply. Forget it.
+            self._in_flight.remove(self._poke)
+            self._poke = None
         self._poke_now()
         self._t_rx = now
 
@@ -604,16 +610,21 @@ class HostProtocol:
         self._t_sync = self._t_rx = now
 
     def _poke_now(self) -> None:
-        """Send an M105 poke, unless one is unanswered; the window holds until it is answered.
+        """Send an M105 poke; the window holds until the latest poke is answered.
 
         The poke is unnumbered: the firmware takes it even while it waits for a resend, and
         its ``ok T:`` comes only once every line before it has been read, so it tells which
-        lines in flight are done whatever their oks did. Every line leaves room for it.
+        lines in flight are done whatever their oks did. Every line leaves room for one.
+        Another poke goes while one is unanswered only if it fits even when nothing in
+        flight has been read: the firmware may have stopped reading, or the first poke's
+        reply may have been lost to noise, and silence cannot tell which.
         """
-        if self._poke is not None:
-            return  # a second poke into a firmware that has stopped reading could overfill it
+        in_flight = sum(f.size for f in self._in_flight)
+        if self._poke is not None and in_flight + len(POKE) > self.settings.rx_buffer_bytes - 1:
+            return
         self._out += POKE
         self._poke = _InFlight(None, len(POKE), m105=True)
+        self._replied_since_poke = False
         self._in_flight.append(self._poke)
         self.stats.pokes += 1
         self.stats.bytes_sent += len(POKE)
