@@ -149,6 +149,7 @@ def test_emergency_stop_from_another_thread_halts_the_firmware():
     port.close()
     assert not result.finished and "emergency stop" in result.reason
     assert server.firmware.halted and "M112" in server.firmware.emergency  # the parser acted as the bytes came
+    assert server.executed[-1] == "M112"  # and the log says so
     assert len([c for c in server.executed if c.startswith("G1")]) < 100
 
 

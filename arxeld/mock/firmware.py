@@ -252,6 +252,7 @@ class MockMarlin:
             word = m.group(1).decode()
             self.emergency.append(word)
             if word == "M112":
+                self.executed.append("M112")  # the line never reaches the queue: record the kill here
                 self._halt()
             elif word == "M108" and self.current and self.current[0] in ("M109", "M190"):
                 self.current = (self.current[0], now)  # stop waiting for the heater
@@ -457,8 +458,6 @@ class MockMarlin:
                       "Cap:SERIAL_XON_XOFF:0\n"
                       f"Cap:AUTOREPORT_TEMP:{int(self.s.autoreport)}\n"
                       f"Cap:EMERGENCY_PARSER:{int(self.s.emergency_parser)}\nCap:BUSY_PROTOCOL:1\n")
-        elif word == "M112":
-            self._halt()
         elif word == "M410":
             self.planner.clear()
         elif word == "G90":
