@@ -43,8 +43,14 @@ class Mock:
         self.tty = self.proc.stdout.readline().strip()
         return self
 
-    def executed(self) -> list[str]:
-        return [c for c in self.log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
+    def executed(self, expected: int) -> list[str]:
+        """The job commands in the log, once it holds ``expected`` of them (the log lags the firmware) or after 5 s."""
+        deadline = time.monotonic() + 5.0
+        while True:
+            done = [c for c in self.log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
+            if len(done) >= expected or time.monotonic() > deadline:
+                return done
+            time.sleep(0.01)
 
     def __exit__(self, *exc):
         self.proc.terminate()
@@ -58,8 +64,7 @@ def run_arxeld(lines: list[str]) -> tuple[float, list[str]]:
         result = SerialLink(port, LinkSettings(rx_buffer_bytes=128)).run_job(lines)
         port.close()
         assert result.finished, result.reason
-        time.sleep(0.3)
-        return result.seconds, mock.executed()
+        return result.seconds, mock.executed(len(lines))
 
 
 def run_printcore(lines: list[str]) -> tuple[float, list[str]]:
@@ -78,9 +83,9 @@ def run_printcore(lines: list[str]) -> tuple[float, list[str]]:
         while core.printing:
             time.sleep(0.005)
         seconds = time.monotonic() - t0
-        time.sleep(0.3)
+        executed = mock.executed(len(lines))  # before disconnecting: printcore's last lines may still be on their way
         core.disconnect()
-        return seconds, mock.executed()
+        return seconds, executed
 
 
 def main() -> None:

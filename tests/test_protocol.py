@@ -583,13 +583,18 @@ def assert_faults_happened(fw, asked: MockSettings):
         assert fw.resends_without_ok > 0
 
 
-@settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10_000), rx=st.floats(0, 3e-3), tx=st.floats(0, 3e-3), drop=st.floats(0, 0.03),
-       resend_ok=st.booleans(), advanced=st.booleans())
-def test_exactly_once_under_random_faults(seed, rx, tx, drop, resend_ok, advanced):
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), rx=st.floats(0, 3e-3), tx=st.floats(0, 3e-3), drop=st.floats(0, 0.05),
+       resend_ok=st.booleans(), advanced=st.booleans(), stall=st.sampled_from([0, 0, 120]),
+       wait=st.sampled_from([0.0, 0.0, 0.2]), small=st.booleans())
+def test_exactly_once_under_random_faults(seed, rx, tx, drop, resend_ok, advanced, stall, wait, small):
+    # Stalls, 'wait', and a firmware that takes a line at a time, on top of noise and lost oks.
     job = moves(300, start=seed)
+    buffers = {"bufsize": 1, "rx_buffer": 64} if small else {}
     host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=seed, corrupt_rx=rx, corrupt_tx=tx,
-                                                     drop_ok=drop, resend_ok=resend_ok, advanced_ok=advanced))
+                                                     drop_ok=drop, resend_ok=resend_ok, advanced_ok=advanced,
+                                                     stall_at=stall, stall_s=0.8, wait_after=wait, **buffers),
+                                   LinkSettings(ok_timeout_s=0.3, rx_buffer_bytes=64 if small else 128))
     assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
     assert executed_moves(fw) == job
     assert fw.overruns == 0

@@ -406,8 +406,8 @@ class HostProtocol:
     def _on_resend(self, n: int) -> None:
         self.stats.resend_requests += 1
         self._expect_resend_ok = True
-        # Marlin 1.x follows a resend request with ok; Marlin 2 does not. Learn which from
-        # what usually follows, and count the rejected line at once on the latter.
+        # Some firmwares follow a resend request with ok; Marlin 2.0's queue.cpp does not.
+        # Learn which from what usually follows, and count the rejected line at once on the latter.
         not_ok, ok = self._resend_followers
         self._popped_at_resend = not_ok > ok
         if self._popped_at_resend:
