@@ -600,6 +600,17 @@ def test_exactly_once_under_random_faults(seed, rx, tx, drop, resend_ok, advance
     assert fw.overruns == 0
 
 
+def test_stop_and_wait_learns_a_firmware_that_sends_no_ok_after_a_resend():
+    # Marlin 2.0's queue.cpp sends "Resend: n" with no ok. Learning that takes one timeout;
+    # counting the next line's ok as the resend's would cost a timeout at every error.
+    job = moves(400)
+    host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=2, resend_ok=False, corrupt_rx=2e-3),
+                                   LinkSettings(flow="stop_and_wait", ok_timeout_s=0.3))
+    assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
+    assert executed_moves(fw) == job and fw.overruns == 0
+    assert fw.resends_without_ok > 10 and host.stats.timeouts <= 2
+
+
 def test_long_commands_with_busy_in_virtual_time():
     job = ["M109 S200", "G28"] + moves(50) + ["G4 S3"] + moves(50, 50)
     host, fw, events, t = simulate(job, MockSettings(speedup=10, busy_interval=1.0),

@@ -186,6 +186,7 @@ class HostProtocol:
         self._confirmed = 0  # highest line number the firmware is known to have executed
         self._last_job_n = 0
         self._expect_resend_ok = False
+        self._sent_since_resend = False  # a line went out after the resend request: an ok next may be its own
         self._popped_at_resend = False
         self._resend_followers = [0, 0]  # replies right after a resend request: [not ok, ok]
         self._advanced = False
@@ -326,8 +327,9 @@ class HostProtocol:
     def _on_reply(self, reply, now: float) -> None:
         if self._expect_resend_ok:
             self._expect_resend_ok = False
-            followed_by_ok = isinstance(reply, L.Ok)
-            self._resend_followers[followed_by_ok] += 1
+            followed_by_ok = isinstance(reply, L.Ok) and not reply.report  # "ok T:" answers an M105, never a resend
+            if not (followed_by_ok and self._sent_since_resend):  # else it may be the next line's ok: learn nothing
+                self._resend_followers[followed_by_ok] += 1
             if not followed_by_ok and not self._popped_at_resend:
                 self._pop_ack()  # no ok came with the resend request: count the rejected line now
         if isinstance(reply, (L.Ok, L.Resend, L.LineError, L.Busy, L.Wait, L.Start)):
@@ -406,6 +408,7 @@ class HostProtocol:
     def _on_resend(self, n: int) -> None:
         self.stats.resend_requests += 1
         self._expect_resend_ok = True
+        self._sent_since_resend = False
         # Some firmwares follow a resend request with ok; Marlin 2.0's queue.cpp does not.
         # Learn which from what usually follows, and count the rejected line at once on the latter.
         not_ok, ok = self._resend_followers
@@ -452,6 +455,7 @@ class HostProtocol:
                 break
             job = self._commit(item)
             chunks.append(data)
+            self._sent_since_resend = True
             entry = _InFlight(n, len(data), L.is_long(command), job, L.command_word(command) == "M105")
             self._in_flight.append(entry)
             self._long_in_flight += entry.long
