@@ -109,7 +109,7 @@ class MockMarlin:
         self.wire = bytearray()
         self.wire_clock = now
         self.rx = bytearray()
-        self.queue: deque[str] = deque()
+        self.queue: deque[tuple[int | None, str]] = deque()  # (line number if it had one, command)
         self.planner: deque[float] = deque()
         self.planner_clock = now
         self.current: tuple[str, float] | None = None
@@ -303,6 +303,7 @@ class MockMarlin:
         text = raw.decode("latin-1").strip().strip("\x00")
         if not text:
             return
+        n = None
         if text[0] == "N":
             m = re.match(r"N(-?\d+)\s*", text)
             if not m:
@@ -346,17 +347,23 @@ class MockMarlin:
             self._emergency_parse(command.encode("latin-1") + b"\n", now)
             if self.halted:
                 return
-        self.queue.append(command)
+        self.queue.append((n, command))
 
-    def _ok(self) -> None:
+    def _ok_and_free(self) -> None:
+        """Answer the command at the head of the queue and free its slot.
+
+        With ADVANCED_OK, as Marlin's ``ok_to_send``: the N is that command's own (none
+        for an unnumbered one), and B still counts its slot as taken.
+        """
+        n, _ = self.queue[0]
         if self.s.drop_ok and self.rng.random() < self.s.drop_ok:
             self.dropped_oks += 1
-            return
-        if self.s.advanced_ok:
-            self._say(f"ok N{self.last_n} P{self.s.block_buffer - len(self.planner)} "
-                      f"B{self.s.bufsize - len(self.queue)}\n")
+        elif self.s.advanced_ok:
+            number = f" N{n}" if n is not None else ""
+            self._say(f"ok{number} P{self.s.block_buffer - len(self.planner)} B{self.s.bufsize - len(self.queue)}\n")
         else:
             self._say("ok\n")
+        self.queue.popleft()
 
     # -- execution -------------------------------------------------------------------------
 
@@ -375,12 +382,11 @@ class MockMarlin:
             if word in ("M109", "M190"):
                 key = "T" if word == "M109" else "B"
                 self.temps[key][0] = self.temps[key][1]
-            self.queue.popleft()
-            self._ok()
+            self._ok_and_free()
             return True
         if not self.queue:
             return False
-        command = self.queue[0]
+        command = self.queue[0][1]
         word = command.split(" ", 1)[0].upper()
         args = {k: float(v) for k, v in _WORD.findall(command[len(word):].upper())}
         if word in ("G0", "G1"):
@@ -401,9 +407,10 @@ class MockMarlin:
             self._immediate(word, args, command)
             if self.halted:
                 return True
-        self.queue.popleft()
-        if word != "M105":  # M105 answers "ok T:..." itself
-            self._ok()
+        if word == "M105":  # M105 answers "ok T:..." itself
+            self.queue.popleft()
+        else:
+            self._ok_and_free()
         self._check_stall(now)
         return True
 
