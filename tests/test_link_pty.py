@@ -258,7 +258,7 @@ def test_board_that_resets_on_open_is_synchronised_after_its_start():
     result, server = stream("baud=1000000&speedup=1000&boot_s=1.2", moves(200), handshake_interval_s=1.0)
     assert result.finished, result.reason
     assert server.firmware.resets == 1
-    assert 1.2 <= result.connect_seconds < 1.7
+    assert 1.1 < result.connect_seconds < 1.7  # the bootloader's 1.2 s from the open, give or take the loop's start
     assert job_commands(server) == moves(200)
 
 

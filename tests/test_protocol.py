@@ -286,6 +286,17 @@ def test_resend_for_a_line_not_yet_sent_is_ignored():
     assert sent_lines(host.data_to_send(0.1))[0] == first[-1] + 1
 
 
+def test_a_resend_request_hit_by_noise_is_checked_against_its_error_line():
+    host, first = _printing()
+    # "Resend: 3" with its first digit hit by noise: the error line before it says Last Line: 2.
+    host.receive_data(b"Error:checksum mismatch, Last Line: 2\nResend: 8003\nok\n", 0.1)
+    assert host.state == LinkState.PRINTING and host.stats.resend_requests_ignored == 0
+    assert sent_lines(host.data_to_send(0.1))[0] == 3
+    # Both hit (neither names a line in the history): noise, ignored.
+    host.receive_data(b"Error:checksum mismatch, Last Line: 7002\nResend: 9003\nok\n", 0.2)
+    assert host.state == LinkState.PRINTING and host.stats.resend_requests_ignored == 1
+
+
 def test_resend_outside_history_aborts_rather_than_send_a_wrong_line():
     host = ready_host(rx_buffer_bytes=64, history_size=10)  # history becomes 4 * 64 lines
     host.start_job(moves(2000), 0.0)

@@ -187,6 +187,7 @@ class HostProtocol:
         self._last_job_n = 0
         self._expect_resend_ok = False
         self._sent_since_resend = False  # a line went out after the resend request: an ok next may be its own
+        self._error_last_line: int | None = None  # "Last Line:" of a line error just before a resend request
         self._popped_at_resend = False
         self._resend_followers = [0, 0]  # replies right after a resend request: [not ok, ok]
         self._advanced = False
@@ -338,12 +339,14 @@ class HostProtocol:
             self._t_rx = now
             self._consecutive_timeouts = 0
             self._replied_since_poke = True
+        error_last_line, self._error_last_line = self._error_last_line, None
         match reply:
             case L.Ok():
                 self._on_ok(reply)
             case L.Resend(line=n):
-                self._on_resend(n)
-            case L.LineError(text=text):
+                self._on_resend(self._checked_resend(n, error_last_line))
+            case L.LineError(text=text, last_line=last):
+                self._error_last_line = last
                 self._events.append(FirmwareSaid(text))
             case L.Busy():
                 pass  # a long command runs; the reply timer was reset above
@@ -404,6 +407,19 @@ class HostProtocol:
             self.send_command("M115")
             self._events.append(Ready())
         self._check_done()
+
+    def _checked_resend(self, n: int, error_last_line: int | None) -> int:
+        """The line a resend request asks for, cross-checked with the error line before it.
+
+        Replies carry no checksum: noise on one digit of ``Resend: n`` would ask for a line
+        far outside the history and end the job. Marlin prints ``Last Line: n-1`` just
+        before; when the two disagree, the one that names a line in the history wins (the
+        earlier if both do: resending more is safe), and neither means noise: ignored (0).
+        """
+        if error_last_line is None or error_last_line + 1 == n:
+            return n
+        candidates = [m for m in (n, error_last_line + 1) if m in self._history]
+        return min(candidates) if candidates else 0
 
     def _on_resend(self, n: int) -> None:
         self.stats.resend_requests += 1
