@@ -225,6 +225,15 @@ def test_advanced_ok_acks_by_line_number_so_lost_oks_do_not_leak():
     assert second[0] == first[-1] + 1 and len(second) == len(first)
 
 
+def test_advanced_ok_naming_a_line_never_sent_counts_as_one_ok():
+    host = ready_host(rx_buffer_bytes=128)
+    host.start_job(moves(100), 0.0)
+    first = sent_lines(host.data_to_send(0.0))
+    host.receive_data(b"ok N%d P15 B3\n" % first[0], 0.1)
+    host.receive_data(b"ok N9%d P15 B3\n" % first[1], 0.1)  # a digit hit by noise
+    assert len(first) > 2 and [f.n for f in host._in_flight] == first[2:]  # not every line up to N9...
+
+
 def test_job_finishes_only_when_the_last_line_is_proven_accepted():
     host = ready_host()
     host.start_job(["G28", "; comment", "", "G1 X1"], 0.0)

@@ -384,6 +384,8 @@ class HostProtocol:
         self.stats.oks += 1
         if ok.line is not None and self.settings.flow == "auto":
             self._advanced = True
+        if ok.line is not None and ok.line >= self._next_n:
+            ok = L.Ok()  # a line never sent: noise on a digit (replies carry no checksum); count it as a plain ok
         if self._advanced and ok.line is not None:
             # Every line up to N was read; an unnumbered one at the head went before them.
             while self._in_flight and (self._in_flight[0].n is None or self._in_flight[0].n <= ok.line):
