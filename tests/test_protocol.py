@@ -4,8 +4,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from arxeld.gcode import lines as L
-from arxeld.gcode.protocol import (FirmwareSaid, HostProtocol, JobAborted, JobFinished, LinkSettings, Ready,
-                                   TemperatureReport, TimedOut)
+from arxeld.gcode.protocol import (POKE, TRANSITIONS, FirmwareSaid, HostProtocol, JobAborted, JobFinished, LinkSettings,
+                                   LinkState, Ready, StateChanged, TemperatureReport, TimedOut)
 from arxeld.mock.firmware import MockSettings
 
 from simulate import executed_moves, moves, simulate
@@ -15,12 +15,41 @@ SYNC = b"N0 M110 N0*125\n"
 
 # --- lines ---------------------------------------------------------------------------------
 
-def test_checksum_and_line_format():
-    assert L.numbered(0, "M110 N0") == SYNC
-    line = L.numbered(12, "G1 X1.5 Y2")
-    body, cs = line[:-1].rsplit(b"*", 1)
-    assert int(cs) == L.checksum(body) and body == b"N12 G1 X1.5 Y2"
+# Checksums from the definition, "the XOR of every byte before the *", and from public
+# pages; literals, so that a wrong checksum function cannot agree with itself.
+PUBLISHED_CHECKSUMS = [
+    # By hand: N 4E ^ 0 30 ^ ' ' 20 ^ M 4D ^ 1 31 ^ 1 31 ^ 0 30 ^ ' ' 20 ^ N 4E ^ 0 30 = 0x7D.
+    ("N0 M110 N0", 125),
+    # By hand: N 4E ^ 3 33 ^ ' ' 20 ^ T 54 ^ 0 30 = 0x39; also the RepRap wiki's G-code page example "N3 T0*57".
+    ("N3 T0", 57),
+    # https://3dprinting.stackexchange.com/questions/3118 (a host's log: "N0 M106*36", "N1 G28*18", "N2 M107*39").
+    ("N0 M106", 36),
+    ("N1 G28", 18),
+    ("N2 M107", 39),
+    # https://hubs.com/talk/t/error-message-bed-heater-doesnt-exist/7401/2, worked byte by byte there.
+    ("N10 G92 X0 Y0 Z0 A0 B0", 107),
+]
+
+
+@pytest.mark.parametrize("body, cs", PUBLISHED_CHECKSUMS)
+def test_checksum_matches_published_values(body, cs):
+    assert L.checksum(body.encode()) == cs
+    n, command = body[1:].split(" ", 1)
+    assert L.numbered(int(n), command) == f"{body}*{cs}\n".encode()
+
+
+def test_line_format_and_comments():
+    assert L.numbered(0, "M110 N0") == SYNC == b"N0 M110 N0*125\n"
     assert L.clean("  G1 X1 ; travel ") == "G1 X1" and L.clean("; only a comment") == ""
+
+
+def test_too_long_lines_counts_the_numbered_line_against_max_cmd_size():
+    fits = "M117 " + "a" * 76  # 81 bytes + "N99999999 " + "*255\n" = 96
+    assert len(f"N99999999 {fits}*255\n") == 96
+    text = ["G28", "; a comment " + "x" * 200, "", fits + "   ; comment", fits + "b", "G1 X1"]
+    assert list(L.too_long_lines(text, 96)) == [(5, 97)]
+    assert list(L.too_long_lines(iter(["G1 " + "X1 " * 40]), 96)) == [(1, 137)]
+    assert list(L.too_long_lines(text, 200)) == []
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -47,6 +76,10 @@ def test_checksum_and_line_format():
     ("Cap:AUTOREPORT_TEMP:1", [L.Capability("AUTOREPORT_TEMP", True)]),
     ("Cap:EMERGENCY_PARSER:0", [L.Capability("EMERGENCY_PARSER", False)]),
     ("echo:Unknown command: \"G999\"", [L.Message("echo:Unknown command: \"G999\"")]),
+    ("FIRMWARE_NAME:Marlin 2.1.2 (Jan 1 2024) SOURCE_CODE_URL:github.com/MarlinFirmware/Marlin PROTOCOL_VERSION:1.0 "
+     "MACHINE_TYPE:Delta EXTRUDER_COUNT:1",
+     [L.FirmwareInfo({"FIRMWARE_NAME": "Marlin 2.1.2 (Jan 1 2024)", "SOURCE_CODE_URL": "github.com/MarlinFirmware/Marlin",
+                      "PROTOCOL_VERSION": "1.0", "MACHINE_TYPE": "Delta", "EXTRUDER_COUNT": "1"})]),
     ("", []),
     ("o\x97", [L.Message("o\x97")]),
 ])
@@ -59,10 +92,9 @@ def test_every_reply_form(text, expected):
 def ready_host(**kw) -> HostProtocol:
     host = HostProtocol(LinkSettings(**kw))
     host.connect(0.0)
-    host.receive_data(b"start\n", 0.0)
     assert host.data_to_send(0.0) == SYNC + SYNC
     events = host.receive_data(b"ok\nok\n", 0.0)
-    assert any(isinstance(e, Ready) for e in events)
+    assert Ready() in events and StateChanged(LinkState.SYNCING, LinkState.READY) in events
     assert host.data_to_send(0.0) == L.numbered(1, "M115")
     host.receive_data(b"FIRMWARE_NAME:Marlin\nCap:AUTOREPORT_TEMP:0\nok\n", 0.0)
     return host
@@ -74,29 +106,67 @@ def sent_lines(data: bytes) -> list[int]:
 
 # --- connection ---------------------------------------------------------------------------
 
-def test_waits_for_start_then_resyncs_twice():
+def test_handshake_goes_at_once_and_is_repeated_until_an_ok():
+    host = HostProtocol(LinkSettings(handshake_interval_s=1.0))
+    assert host.connect(0.0) == [StateChanged(LinkState.CLOSED, LinkState.SYNCING)]
+    assert host.data_to_send(0.0) == SYNC + SYNC  # no wait for 'start': a native-USB board never says it
+    host.poll(0.99)
+    assert host.data_to_send(0.99) == b""
+    host.poll(1.0)
+    assert host.data_to_send(1.0) == SYNC + SYNC
+    events = host.receive_data(b"ok\n", 1.01)
+    assert Ready() in events and host.state == LinkState.READY
+    # The three handshakes still unanswered stay counted: their oks are still to come.
+    assert len(host._in_flight) == 3
+
+
+def test_start_while_syncing_is_a_reboot_and_restarts_the_handshake():
     host = HostProtocol()
     host.connect(0.0)
-    assert host.data_to_send(0.0) == b""
+    host.data_to_send(0.0)  # lost in the bootloader of a board that resets on open
     host.receive_data(b"echo: boot banner\nsta", 0.1)
     assert host.data_to_send(0.1) == b""
     host.receive_data(b"rt\n", 0.2)
     assert host.data_to_send(0.2) == SYNC + SYNC
+    assert len(host._in_flight) == 2  # the handshakes sent before the reboot can never be answered
+    host.receive_data(b"ok\nok\n", 0.3)
+    assert host.state == LinkState.READY and host.data_to_send(0.3) == L.numbered(1, "M115")
 
 
-def test_connect_timeout_resyncs_without_start():
-    host = HostProtocol(LinkSettings(connect_timeout_s=2.0))
+def test_handshake_repeats_never_overfill_a_busy_firmware():
+    host = HostProtocol(LinkSettings(rx_buffer_bytes=64, handshake_interval_s=1.0))
     host.connect(0.0)
-    host.poll(1.9)
-    assert host.data_to_send(1.9) == b""
-    host.poll(2.0)
-    assert host.data_to_send(2.0) == SYNC + SYNC
+    sent = host.data_to_send(0.0)
+    for t in range(1, 10):
+        host.poll(float(t))
+        sent += host.data_to_send(float(t))
+    assert len(sent) == 2 * len(SYNC + SYNC) <= 63
+
+
+def test_no_answer_to_the_handshake_gives_up():
+    host = HostProtocol(LinkSettings(connect_timeout_s=3.0))
+    host.connect(0.0)
+    host.poll(2.9)
+    assert host.state == LinkState.SYNCING
+    assert StateChanged(LinkState.SYNCING, LinkState.CLOSED) in host.poll(3.0)
+    assert "none of the M110 handshakes" in host.abort_reason
+
+
+def test_every_state_change_is_an_event_and_follows_the_table():
+    host = ready_host()
+    seen = [host.state]
+    for event in host.start_job(moves(3), 0.0) + host.pause() + host.resume() + host.cancel():
+        if isinstance(event, StateChanged):
+            assert event.old == seen[-1] and any(k[0] == event.old and v == event.new for k, v in TRANSITIONS.items())
+            seen.append(event.new)
+    assert seen == [LinkState.READY, LinkState.PRINTING, LinkState.PAUSED, LinkState.PRINTING, LinkState.READY]
+    with pytest.raises(RuntimeError, match="not allowed"):
+        host.resume()  # not paused: the table has no (ready, resume)
 
 
 def test_capabilities_choose_autoreport_over_polling():
     host = HostProtocol(LinkSettings(temperature_interval_s=2.0))
     host.connect(0.0)
-    host.receive_data(b"start\n", 0.0)
     host.data_to_send(0.0)
     host.receive_data(b"ok\nok\n", 0.0)
     host.data_to_send(0.0)  # M115
@@ -122,8 +192,9 @@ def test_rx_byte_window_never_overfills_the_firmware_buffer():
     host = ready_host(rx_buffer_bytes=128)
     host.start_job(moves(50), 0.0)
     data = host.data_to_send(0.0)
-    assert 0 < len(data) <= 127
-    assert len(data) + len(L.numbered(len(sent_lines(data)) + 2, moves(50)[len(sent_lines(data))])) > 127
+    # Every line leaves room for one M105 poke (see the stall tests).
+    assert 0 < len(data) + len(POKE) <= 127
+    assert len(data) + len(L.numbered(len(sent_lines(data)) + 2, moves(50)[len(sent_lines(data))])) + len(POKE) > 127
     assert host.data_to_send(0.0) == b""  # window full
     host.receive_data(b"ok\n", 0.01)
     more = host.data_to_send(0.01)
@@ -154,6 +225,15 @@ def test_advanced_ok_acks_by_line_number_so_lost_oks_do_not_leak():
     assert second[0] == first[-1] + 1 and len(second) == len(first)
 
 
+def test_advanced_ok_naming_a_line_never_sent_counts_as_one_ok():
+    host = ready_host(rx_buffer_bytes=128)
+    host.start_job(moves(100), 0.0)
+    first = sent_lines(host.data_to_send(0.0))
+    host.receive_data(b"ok N%d P15 B3\n" % first[0], 0.1)
+    host.receive_data(b"ok N9%d P15 B3\n" % first[1], 0.1)  # a digit hit by noise
+    assert len(first) > 2 and [f.n for f in host._in_flight] == first[2:]  # not every line up to N9...
+
+
 def test_job_finishes_only_when_the_last_line_is_proven_accepted():
     host = ready_host()
     host.start_job(["G28", "; comment", "", "G1 X1"], 0.0)
@@ -162,7 +242,8 @@ def test_job_finishes_only_when_the_last_line_is_proven_accepted():
     # A plain ok also follows a rejected line whose resend request may have been lost.
     assert host.receive_data(b"ok\n", 1.0) == []
     assert host.data_to_send(1.0) == L.numbered(4, "M105")
-    assert host.receive_data(TEMP_OK, 1.1) == [JobFinished(2), TemperatureReport({"T": (20.0, 0.0), "B": (20.0, 0.0)})]
+    assert host.receive_data(TEMP_OK, 1.1) == [StateChanged(LinkState.PRINTING, LinkState.READY), JobFinished(2),
+                                               TemperatureReport({"T": (20.0, 0.0), "B": (20.0, 0.0)})]
 
 
 def test_lost_resend_request_at_the_end_of_a_job_is_recovered():
@@ -212,6 +293,17 @@ def test_resend_for_a_line_not_yet_sent_is_ignored():
     host.receive_data(b"Resend: %d\nok\n" % (first[-1] + 5), 0.1)
     assert host.stats.resend_requests_ignored == 1
     assert sent_lines(host.data_to_send(0.1))[0] == first[-1] + 1
+
+
+def test_a_resend_request_hit_by_noise_is_checked_against_its_error_line():
+    host, first = _printing()
+    # "Resend: 3" with its first digit hit by noise: the error line before it says Last Line: 2.
+    host.receive_data(b"Error:checksum mismatch, Last Line: 2\nResend: 8003\nok\n", 0.1)
+    assert host.state == LinkState.PRINTING and host.stats.resend_requests_ignored == 0
+    assert sent_lines(host.data_to_send(0.1))[0] == 3
+    # Both hit (neither names a line in the history): noise, ignored.
+    host.receive_data(b"Error:checksum mismatch, Last Line: 7002\nResend: 9003\nok\n", 0.2)
+    assert host.state == LinkState.PRINTING and host.stats.resend_requests_ignored == 1
 
 
 def test_resend_outside_history_aborts_rather_than_send_a_wrong_line():
@@ -288,10 +380,114 @@ def test_autoreported_temperatures_do_not_hide_lost_oks():
     assert isinstance(host.poll(1.0)[0], TimedOut)
 
 
-def test_wait_means_lost_oks():
+def test_wait_holds_the_window_and_a_poke_tells_which_lines_are_done():
     host, first = _printing(n_lines=3)
     host.receive_data(b"wait\n", 0.5)
-    assert not host._in_flight and host.data_to_send(0.5) == L.numbered(first[-1] + 1, "M105")
+    # The lines stay counted in flight (their oks may yet come); only a poke goes out.
+    assert [f.n for f in host._in_flight if f.n] == first
+    assert host.data_to_send(0.5) == POKE
+    events = host.receive_data(TEMP_OK, 0.6)
+    assert not host._in_flight  # "ok T:" came after every line before the poke
+    assert sent_lines(host.data_to_send(0.6)) == [first[-1] + 1]  # M105 proves the end of the job
+    assert JobFinished(3) in host.receive_data(TEMP_OK, 0.7) and JobFinished(3) not in events
+
+
+def test_late_oks_after_a_stall_free_the_right_lines_and_never_overfill():
+    host, first = _printing(n_lines=100, ok_timeout_s=1.0, rx_buffer_bytes=95)
+    in_flight = sum(f.size for f in host._in_flight)
+    events = host.poll(1.0)  # the firmware stopped reading: silence
+    assert events == [TimedOut(1, 1.0)]
+    assert host.data_to_send(1.0) == POKE and in_flight + len(POKE) <= 94
+    host.poll(2.0)
+    # A second poke would fit only if the firmware had read something; silence cannot say so.
+    assert in_flight + 2 * len(POKE) > 94 and host.data_to_send(2.0) == b""
+    # The stall ends: the oks come late, one per line, then the poke's "ok T:".
+    host.receive_data(b"ok\n", 2.5)
+    assert [f.n for f in host._in_flight][:2] == first[1:3]
+    assert host.data_to_send(2.5) == b""  # still held: the window opens when the poke is answered
+    host.receive_data(b"ok\n" * (len(first) - 1) + TEMP_OK, 2.6)
+    assert not host._in_flight
+    assert sent_lines(host.data_to_send(2.6))[0] == first[-1] + 1
+
+
+def test_a_poke_answer_resynchronises_a_count_that_lost_oks():
+    host, first = _printing(n_lines=100, ok_timeout_s=1.0)
+    host.poll(1.0)
+    assert host.data_to_send(1.0) == POKE
+    # Every line ran but its ok was lost: only the poke answers.
+    host.receive_data(TEMP_OK, 1.1)
+    assert not host._in_flight and sent_lines(host.data_to_send(1.1))[0] == first[-1] + 1
+
+
+def test_a_poke_lost_to_noise_is_replaced():
+    host, first = _printing(n_lines=100, ok_timeout_s=1.0)
+    host.poll(1.0)
+    assert host.data_to_send(1.0) == POKE
+    host.receive_data(b"ok\n" + b"o\x83\n", 1.2)  # one late ok; the poke's reply is garbage
+    host.poll(2.2)
+    assert host.data_to_send(2.2) == POKE  # the firmware was talking, so the first poke is gone
+    host.receive_data(TEMP_OK, 2.3)
+    assert not host._in_flight and sent_lines(host.data_to_send(2.3))[0] == first[-1] + 1
+
+
+def test_a_poke_is_answered_while_a_resend_waits_for_room():
+    # The oks of two lines were lost, then a line was rejected: its resend cannot fit
+    # behind the lines still counted. The unnumbered poke is taken all the same.
+    host = ready_host(rx_buffer_bytes=100, ok_timeout_s=1.0)
+    host.start_job(moves(20), 0.0)
+    first = sent_lines(host.data_to_send(0.0))
+    assert len(first) == 3
+    # A firmware that sends no ok after a resend request (Marlin 2).
+    host.receive_data(b"Error:checksum mismatch, Last Line: %d\nResend: %d\n" % (first[-1] - 1, first[-1]), 0.1)
+    assert host.data_to_send(0.1) == b""  # no room for the resend
+    host.poll(1.1)
+    assert host.data_to_send(1.1) == POKE
+    host.receive_data(TEMP_OK, 1.2)
+    assert sent_lines(host.data_to_send(1.2))[0] == first[-1]  # the resend goes now
+
+
+# --- live controls -------------------------------------------------------------------------
+
+def test_pause_stops_job_lines_at_a_line_boundary_and_resume_goes_on():
+    host, first = _printing(n_lines=20)
+    assert host.pause() == [StateChanged(LinkState.PRINTING, LinkState.PAUSED)]
+    host.receive_data(b"ok\n" * len(first), 0.1)
+    host.send_command("M117 paused")
+    assert host.data_to_send(0.1) == L.numbered(first[-1] + 1, "M117 paused")  # host commands still go
+    assert host.job_progress() == (len(first), len(first))
+    host.receive_data(b"ok\n", 0.2)
+    assert host.data_to_send(0.2) == b""  # no job line while paused
+    host.resume()
+    assert sent_lines(host.data_to_send(0.3))[0] == first[-1] + 2
+
+
+def test_job_progress_counts_lines_in_flight_and_due_for_resend_as_not_acknowledged():
+    host, first = _printing(n_lines=20)
+    assert host.job_progress() == (0, len(first))
+    host.receive_data(b"ok\n", 0.1)
+    assert host.job_progress() == (1, len(first))
+    host.receive_data(b"Error:checksum mismatch, Last Line: %d\nResend: %d\nok\n" % (first[0], first[1]), 0.2)
+    assert host.job_progress() == (1, len(first))  # the rejected line's ok freed bytes, not the line
+
+
+@pytest.mark.parametrize("parser", [True, False])
+def test_m108_and_m410_go_out_of_band_only_with_the_emergency_parser(parser):
+    host = HostProtocol(LinkSettings())
+    host.connect(0.0)
+    host.data_to_send(0.0)
+    host.receive_data(b"ok\nok\n", 0.0)
+    host.data_to_send(0.0)
+    host.receive_data(b"Cap:EMERGENCY_PARSER:%d\nCap:AUTOREPORT_TEMP:0\nok\n" % parser, 0.0)
+    host.start_job(moves(50), 0.0)
+    first = sent_lines(host.data_to_send(0.0))  # the window is full
+    host.send_command("M108")
+    host.send_command("M410")
+    if parser:
+        assert host.data_to_send(0.1) == b"M108\nM410\n"  # at once, ahead of every line not yet sent
+    else:
+        assert host.data_to_send(0.1) == b""  # they wait their turn
+        host.receive_data(b"ok\n" * len(first), 0.2)
+        assert host.data_to_send(0.2).startswith(L.numbered(first[-1] + 1, "M108") + L.numbered(first[-1] + 2, "M410"))
 
 
 # --- resets, halts, emergency stop ---------------------------------------------------------------
@@ -315,10 +511,12 @@ def test_halt_ends_the_job():
 
 def test_emergency_stop_is_out_of_band_numbered_then_heaters_off():
     host, first = _printing()
-    data = host.emergency_stop()
+    events = host.emergency_stop()
+    assert StateChanged(LinkState.READY, LinkState.HALTED) in events
+    assert any(isinstance(e, JobAborted) and "emergency stop" in e.reason for e in events)
     n = first[-1] + 1
-    assert data == L.numbered(n, "M112") + b"M104 S0\nM140 S0\n"
-    assert host.state == "halted" and host.data_to_send(1.0) == b""
+    assert host.data_to_send(1.0) == b"M112\n" + L.numbered(n, "M112") + b"M104 S0\nM140 S0\n"
+    assert host.state == LinkState.HALTED and host.data_to_send(1.1) == b""
 
 
 # --- the same bytes, split anywhere ----------------------------------------------------------------
@@ -381,7 +579,7 @@ def test_same_bytes_split_at_any_set_of_offsets(cuts):
     {"drop_ok": 0.01},
     {"resend_ok": False, "corrupt_rx": 2e-3},
     {"advanced_ok": True, "drop_ok": 0.02, "corrupt_rx": 1e-3},
-    {"corrupt_rx": 1e-4, "corrupt_tx": 1e-4, "corrupt_max_per_line": 0},
+    {"corrupt_rx": 1e-4, "corrupt_tx": 1e-3, "corrupt_max_per_line": 0},  # a merged reply only loses an ok
     {"wait_after": 0.2, "drop_ok": 0.05},
 ])
 def test_every_line_runs_exactly_once_in_order(faults):
@@ -389,17 +587,48 @@ def test_every_line_runs_exactly_once_in_order(faults):
     host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=11, **faults))
     assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
     assert executed_moves(fw) == job
+    assert fw.overruns == 0
+    assert_faults_happened(fw, MockSettings(**faults))
 
 
-@settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10_000), rx=st.floats(0, 3e-3), tx=st.floats(0, 3e-3), drop=st.floats(0, 0.03),
-       resend_ok=st.booleans(), advanced=st.booleans())
-def test_exactly_once_under_random_faults(seed, rx, tx, drop, resend_ok, advanced):
+def assert_faults_happened(fw, asked: MockSettings):
+    """A fault test that injected nothing would pass for the wrong reason."""
+    if asked.corrupt_rx:
+        assert fw.corrupted_rx > 0
+    if asked.corrupt_tx:
+        assert fw.corrupted_tx > 0
+    if asked.drop_ok:
+        assert fw.dropped_oks > 0
+    if not asked.resend_ok:
+        assert fw.resends_without_ok > 0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), rx=st.floats(0, 3e-3), tx=st.floats(0, 3e-3), drop=st.floats(0, 0.05),
+       resend_ok=st.booleans(), advanced=st.booleans(), stall=st.sampled_from([0, 0, 120]),
+       wait=st.sampled_from([0.0, 0.0, 0.2]), small=st.booleans())
+def test_exactly_once_under_random_faults(seed, rx, tx, drop, resend_ok, advanced, stall, wait, small):
+    # Stalls, 'wait', and a firmware that takes a line at a time, on top of noise and lost oks.
     job = moves(300, start=seed)
+    buffers = {"bufsize": 1, "rx_buffer": 64} if small else {}
     host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=seed, corrupt_rx=rx, corrupt_tx=tx,
-                                                     drop_ok=drop, resend_ok=resend_ok, advanced_ok=advanced))
+                                                     drop_ok=drop, resend_ok=resend_ok, advanced_ok=advanced,
+                                                     stall_at=stall, stall_s=0.8, wait_after=wait, **buffers),
+                                   LinkSettings(ok_timeout_s=0.3, rx_buffer_bytes=64 if small else 128))
     assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
     assert executed_moves(fw) == job
+    assert fw.overruns == 0
+
+
+def test_stop_and_wait_learns_a_firmware_that_sends_no_ok_after_a_resend():
+    # Marlin 2.0's queue.cpp sends "Resend: n" with no ok. Learning that takes one timeout;
+    # counting the next line's ok as the resend's would cost a timeout at every error.
+    job = moves(400)
+    host, fw, events, _ = simulate(job, MockSettings(speedup=1000, seed=2, resend_ok=False, corrupt_rx=2e-3),
+                                   LinkSettings(flow="stop_and_wait", ok_timeout_s=0.3))
+    assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
+    assert executed_moves(fw) == job and fw.overruns == 0
+    assert fw.resends_without_ok > 10 and host.stats.timeouts <= 2
 
 
 def test_long_commands_with_busy_in_virtual_time():
@@ -408,4 +637,5 @@ def test_long_commands_with_busy_in_virtual_time():
                                    LinkSettings(ok_timeout_s=0.5))
     assert any(isinstance(e, JobFinished) for e in events), host.abort_reason
     assert host.stats.timeouts == 0  # heating for 18 s and homing are not timeouts
+    assert fw.overruns == 0
     assert [c for c in fw.executed if not c.startswith(("M105", "M115", "M110", "M155"))] == job
