@@ -34,3 +34,5 @@ bench: $(BIN)/python
 	$(BIN)/pip install -q --no-deps printrun
 	$(BIN)/python benchmarks/discretise.py
 	$(BIN)/python benchmarks/stream.py
+	$(BIN)/python benchmarks/toolpath.py
+	$(BIN)/python benchmarks/plan_scale.py

@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from .errors import ArxelError, load_yaml, validate
+from .geometry.nozzle import PLAN_MARGIN_MM
 
 
 class _Strict(BaseModel):
@@ -36,15 +37,16 @@ class Nozzle(_Strict):
 
         Two posts s apart clear each other only if s exceeds the hot end's reach at their
         height, r + min(s, L)·tan θ. At θ ≥ 45° that needs s > r + L·tan θ; a narrower cone
-        allows s = r / (1 − tan θ) when that is within the cone length. Never below the tip
-        plus clearance.
+        allows s = r / (1 − tan θ) when that is within the cone length. r includes the
+        margin the planner keeps (``arxeld.geometry.nozzle.PLAN_MARGIN_MM``); rounded up to
+        0.01 mm (posts exactly that far apart clear: the model's test is strict), and never below the tip plus clearance.
         """
-        r = self.tip_outer_diameter_mm / 2
+        r = self.tip_outer_diameter_mm / 2 + PLAN_MARGIN_MM
         t = math.tan(math.radians(self.cone_half_angle_deg))
         reach = r + self.cone_length_mm * t
         if t < 1 and r / (1 - t) <= self.cone_length_mm:
             reach = r / (1 - t)
-        return round(max(reach, self.tip_outer_diameter_mm + self.clearance_mm), 6)
+        return max(math.ceil(round(reach * 100, 6)) / 100, self.tip_outer_diameter_mm + self.clearance_mm)
 
 
 class Filament(_Strict):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from arxeld.design.budget import Fitter, filament_per_path, fit, leaf_lengths, mass_g
+from arxeld.design.budget import Fitter, Material, fit, mass_g
 from arxeld.errors import ArxelError
 from arxeld.hookspecs import hookimpl
 
@@ -13,7 +13,7 @@ from arxeld.hookspecs import hookimpl
 def arxel_budget(job, grid):
     fields = grid.leaves.fields
     sr = (fields["shape"].astype(np.int64) * 4 + fields["rotation"].astype(np.int64) // 90)
-    per_path = filament_per_path(job.profile)
+    material = Material(grid, job.profile)
     budget = job.job.budget
     limit_fil = None
     if budget.max_filament_m is not None:
@@ -21,23 +21,25 @@ def arxel_budget(job, grid):
     if budget.max_mass_g is not None:
         by_mass = budget.max_mass_g / mass_g(job.profile, 1.0)
         limit_fil = by_mass if limit_fil is None else min(limit_fil, by_mass)
-    path = float(leaf_lengths(grid, sr).sum())
+    path, filament = material.of(sr)
     swaps = 0
-    if limit_fil is not None and path * per_path > limit_fil:
+    if limit_fil is not None and filament > limit_fil:
         fitter = Fitter(grid.solve[1], sr)
         eligible = np.ones(len(sr), bool) if budget.allow_interesting else grid.leaves.level == 0
-        path, swaps = fit(grid, fitter, limit_fil / per_path, eligible, budget.seed)
+        filament, swaps = fit(grid, fitter, material, limit_fil, eligible, budget.seed)
         sr = np.array(fitter.sr, dtype=np.int64)
+        path, filament = material.of(sr)
         fields["shape"][:] = sr // 4
         fields["rotation"][:] = 90 * (sr % 4)
-        if path * per_path > limit_fil + 1e-6:
+        if filament > limit_fil + 1e-6:
             which = "max_filament_m" if budget.max_filament_m is not None else "max_mass_g"
-            raise ArxelError(job.path, f"budget.{which}", f"the smallest design reached needs {path * per_path / 1000:.3f} m "
-                             f"of filament ({mass_g(job.profile, path * per_path):.1f} g), over the limit of "
-                             f"{limit_fil / 1000:.3f} m", "raise the limit, set budget.allow_interesting: true, or "
-                             "use a coarser resolution, smaller regions or lower densities")
-    grid.info["material"] = {"path_mm": round(path, 3), "filament_mm": round(path * per_path, 3),
-                             "mass_g": round(mass_g(job.profile, path * per_path), 3)}
+            raise ArxelError(job.path, f"budget.{which}", f"the smallest design reached needs {filament / 1000:.4g} m "
+                             f"of filament ({mass_g(job.profile, filament):.4g} g), over the limit of "
+                             f"{limit_fil / 1000:.4g} m ({mass_g(job.profile, limit_fil):.4g} g)",
+                             "raise the limit, set budget.allow_interesting: true, or use a coarser resolution, "
+                             "smaller regions or lower densities")
+    grid.info["material"] = {"path_mm": round(path, 3), "filament_mm": round(filament, 3),
+                             "mass_g": round(mass_g(job.profile, filament), 3)}
     info = {"swaps": swaps}
     if budget.max_filament_m is not None:
         info["limit_filament_mm"] = budget.max_filament_m * 1000.0

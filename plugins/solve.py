@@ -62,7 +62,7 @@ def arxel_solve(job, grid, progress):
     try:
         sol = solve(layout, relations, ranked, classes, fallback, progress=progress)
     except Unsolvable as exc:
-        raise unsolvable_error(job.path, grid, exc.leaf, exc.why) from None
+        raise unsolvable_error(job.path, grid, exc) from None
     fields = grid.leaves.fields
     sr = sol.shape_rotation
     fields["shape"][:] = sr // 4

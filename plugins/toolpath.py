@@ -22,7 +22,7 @@ def arxel_toolpath(job, grid, out_dir):
         return grid
     profile = job.profile
     tp = build(grid, profile)
-    check_volume(tp, profile, job.path, job.job.scale)
+    check_volume(tp, grid, profile, job.path, job.job.scale)
     text = gcode(tp, grid, profile)
     too_long = [i for i, line in enumerate(text.splitlines(), 1)
                 if len(line.split(";", 1)[0].strip()) + 20 > profile.firmware.max_cmd_size]
@@ -37,8 +37,8 @@ def arxel_toolpath(job, grid, out_dir):
     if out.obj:
         write_toolpath_obj(tp, grid, out_dir / facts.TOOLPATH_OBJ)
         write_arxels_obj(tp, grid, out_dir / facts.ARXELS_OBJ)
-    if out.preview:
-        write_preview(tp, grid, out_dir / facts.PREVIEW_PNG, job.path)
+    if out.preview and (missing := write_preview(tp, grid, out_dir / facts.PREVIEW_PNG)):
+        grid.warnings.append(missing)
     replayed, findings = audit(text, profile)
     counts = {"collisions": sum(f.kind == "collision" for f in findings),
               "floating": sum(f.kind == "floating" for f in findings),

@@ -95,7 +95,7 @@ def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
     assert result.returncode == 0, result.stderr
     job = d.wait(1, states=("ready", "failed", "done"))
     assert job["state"] == "ready", job
-    assert job["artifacts"] == ["grid.json", "grid.npz", "report.json"]
+    assert {"grid.json", "grid.npz", "report.json", "preview.png"} <= set(job["artifacts"])
     assert (d.state / "jobs" / "1" / "print.gcode").is_file()  # the plan's G-code became the job's
     assert job["report"]["audit"]["collisions"] == 0 and job["report"]["arxels"]["by_level"]["1"] > 0
     # The daemon works on uploaded copies under its own state directory.

@@ -81,6 +81,19 @@ def box_l1(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def box_fine(tmp_path_factory):
+    """Levels 0, 1 and 2 (8, 4 and 2 mm) under a short, fine nozzle (0.4 mm tip, 1 mm cone), where
+    the 4 mm arxels get a dense configuration."""
+    d = tmp_path_factory.mktemp("box_fine")
+    write_box(d, BOX_L0)
+    write_profile(d, {"tip_outer_diameter_mm": 0.4, "cone_length_mm": 1.0, "clearance_mm": 0.5}, "fine.yaml")
+    text = ("mesh: box.stl\nresolution: 8\nprofile: fine.yaml\nregions:\n"
+            "  - {name: a, box: {min: [-12, -12, -8], max: [4, 4, 8]}, level: 1, density: 0.8, opacity: 0.9}\n"
+            "  - {name: b, box: {min: [-12, -12, -8], max: [-4, -4, 0]}, level: 2, density: 0.9, opacity: 0.9}\n")
+    return Planned(write_job(d, text), d / "out")
+
+
+@pytest.fixture(scope="module")
 def ulna(tmp_path_factory):
     return Planned(EXAMPLES / "ulna" / "job.yaml", tmp_path_factory.mktemp("ulna") / "out")
 
@@ -259,7 +272,7 @@ def assert_solved_fields(p: Planned):
     assert [(int(i), int(lv)) for i, lv in marks] == [(a["index"], a["level"]) for a in by_order]
 
 
-@pytest.mark.parametrize("fixture", ["box_l0", "box_l1", "ulna"])
+@pytest.mark.parametrize("fixture", ["box_l0", "box_l1", "box_fine", "ulna"])
 def test_solved_fixture_is_collision_free_by_brute_force(fixture, request):
     p = request.getfixturevalue(fixture)
     assert_solved_fields(p)
@@ -267,8 +280,11 @@ def test_solved_fixture_is_collision_free_by_brute_force(fixture, request):
     assert p.report["audit"] == p.report["audit"] | {"collisions": 0, "floating": 0, "outside": 0}
 
 
-def test_multi_level_fixture_has_both_levels(box_l1, ulna):
+def test_multi_level_fixture_has_both_levels(box_l1, box_fine, ulna):
     assert box_l1.report["arxels"]["by_level"] == {"0": 44, "1": 32}
+    assert box_fine.report["arxels"]["by_level"] == {"0": 10, "1": 56, "2": 64}
+    # Not only posts: the checked fixtures print configurations beyond the bare post at every level.
+    assert {a["level"] for a in box_fine.grid["arxels"] if a["shape"] > 0} >= {0, 1}
     assert set(ulna.report["arxels"]["by_level"]) == {"0", "1"}
     sizes = {a["size"] for a in box_l1.grid["arxels"]}
     assert sizes == {8.0, 4.0}
@@ -310,7 +326,8 @@ def test_stroke_geometry_of_each_arxel_is_its_shape(box_l0, basic):
 # --- unsolvable fixtures -----------------------------------------------------------------------------
 
 def test_resolution_below_the_nozzle_reach_is_refused_in_one_line(tmp_path):
-    # A 20 mm cone at 60°: the hot end reaches 0.5 + 20·tan 60° = 35.1 mm; 8 mm posts must collide.
+    # A 20 mm cone at 60°: the hot end reaches 0.5 + 20·tan 60° = 35.14 mm, 35.25 mm with the
+    # planner's 0.1 mm margin, rounded up to 0.01 mm; 8 mm posts must collide.
     write_box(tmp_path, BOX_L0)
     write_profile(tmp_path, {"cone_length_mm": 20, "cone_half_angle_deg": 60})
     job = write_job(tmp_path, "mesh: box.stl\nresolution: 8\nprofile: custom.yaml\n")
@@ -318,7 +335,7 @@ def test_resolution_below_the_nozzle_reach_is_refused_in_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {job}: resolution: "), r.stderr
-    assert "35.141" in lines[0] and "fix: use at least 35.141" in lines[0]
+    assert "(35.25 mm for profile" in lines[0] and "fix: use at least 35.25" in lines[0]
     assert not (tmp_path / "out" / "print.gcode").exists()
 
 
@@ -382,8 +399,6 @@ def test_budget_is_met_and_stays_collision_free(budgeted):
         assert_solved_fields(p)
 
 
-@pytest.mark.xfail(strict=True, reason="budget counts shape length x edge at flow_pct.up only; the G-code also "
-                   "extrudes knots and ease-up (double flow), so the print uses more filament than the limit")
 def test_budget_limit_holds_for_the_filament_the_gcode_extrudes(budgeted):
     limit_m, _, a, _, _ = budgeted
     extruded = bf.total_extrusion(a.gcode)
@@ -417,25 +432,28 @@ def test_unreachable_budget_exits_2_naming_the_limit_and_the_smallest_length(tmp
     m = re.search(r"smallest design reached needs ([\d.]+) m", lines[0])
     assert m and float(m[1]) > 0.001, lines[0]
     assert "0.001" in lines[0] and "fix:" in lines[0]
-    # The smallest reached is what the sparsest allowed shapes would take, no less.
+    # The smallest reached is the sparsest design: a post (length 1 per edge) in each of the 18
+    # arxels, as the knot strategy prints it: 8 mm up, its first 0.3 mm at double flow, and a
+    # 0.6 mm knot down and up again.
     basic = validate("basic", BASIC, 45)
     per_path = (0.4 / 1.75) ** 2
-    assert float(m[1]) >= 18 * basic.length[0] * 8 * per_path / 1000 - 5e-4
+    assert basic.length[0] == 1.0
+    assert float(m[1]) == pytest.approx(18 * (8 + 0.3 + 2 * 0.6) * per_path / 1000, abs=2e-4)
 
 
 # --- report -------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("fixture", ["box_l0", "box_l1", "ulna"])
+@pytest.mark.parametrize("fixture", ["box_l0", "box_l1", "box_fine", "ulna"])
 def test_report_has_material_budget_solve_and_shapes(fixture, request, basic):
     p = request.getfixturevalue(fixture)
     r = p.report
     n = r["arxels"]["leaves"]
     mat = r["material"]
-    per_path = (p.profile.wire.line_width_mm / p.profile.filament.diameter_mm) ** 2 * p.profile.flow_pct.up / 100
-    # Path: shape length per unit edge times edge, summed over leaves (from grid.json).
-    path = sum(basic.length[4 * a["shape"] + a["rotation"] // 90] * a["size"] for a in p.grid["arxels"])
-    assert mat["path_mm"] == pytest.approx(path, abs=2e-3)
-    assert mat["filament_mm"] == pytest.approx(mat["path_mm"] * per_path, abs=2e-3)
+    # The budget counts what the G-code prints and extrudes (knots, ease-up and all), read
+    # back from print.gcode by the independent reader; at least the bare shapes' length.
+    bare = sum(basic.length[4 * a["shape"] + a["rotation"] // 90] * a["size"] for a in p.grid["arxels"])
+    assert mat["path_mm"] == pytest.approx(r["path"]["printed_mm"], rel=1e-4) and mat["path_mm"] > bare
+    assert mat["filament_mm"] == pytest.approx(bf.total_extrusion(p.gcode), rel=1e-4)
     area = math.pi * (p.profile.filament.diameter_mm / 2) ** 2
     assert mat["mass_g"] == pytest.approx(mat["filament_mm"] * area * p.profile.filament.density_g_cm3 / 1000, abs=2e-3)
     assert r["budget"]["swaps"] == 0 and "limit_filament_mm" not in r["budget"]
@@ -446,3 +464,121 @@ def test_report_has_material_budget_solve_and_shapes(fixture, request, basic):
     assert set(hist) == {str(c) for c in range(6)} and sum(hist.values()) == n
     counts = np.bincount([a["shape"] for a in p.grid["arxels"]], minlength=6)
     assert [hist[str(c)] for c in range(6)] == counts.tolist()
+
+
+# --- the solver's tables against the brute-force checker --------------------------------------------
+
+def _strokes(basic, sr, size, wire, shift=(0.0, 0.0, 0.0)):
+    pts = commanded(basic.shapes[sr] * size, wire).points + np.asarray(shift, float)
+    return [bf.Move(a, b, True) for a, b in zip(pts[:-1], pts[1:])], pts
+
+
+@pytest.mark.parametrize("size", [
+    8.0,
+    4.0,
+])
+def test_shapes_the_solver_accepts_do_not_hit_themselves(size, basic):
+    from arxeld.design.solver import PairTables
+    from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
+
+    profile = load_profile("generic-marlin-delta")
+    tables = PairTables(basic, profile.wire, Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM), size, [1])
+    tool = bf.Tool.of(profile)
+    accepted = [sr for sr in range(24) if tables.self_ok[1] >> sr & 1]
+    assert 0 in accepted  # the post always stands
+    bad = {}
+    for sr in accepted:
+        rep = bf.check(_strokes(basic, sr, size, profile.wire)[0], tool)
+        if rep.collisions:
+            bad[sr] = bf.describe(rep, 1)
+    assert not bad, bad
+
+
+def test_pair_tables_agree_with_brute_force(basic):
+    """Pairs of 8 mm neighbours that the solver's tables let stand together (sampled, seeded):
+    printed one after the other as the toolpath does (chained, or lift-travel-descend), the
+    later one's nozzle never meets the earlier one's strands, and the later one is carried."""
+    from arxeld.design.solver import PairTables
+    from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
+
+    profile = load_profile("generic-marlin-delta")
+    w = 8.0
+    tables = PairTables(basic, profile.wire, Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM), w, [1])
+    tool = bf.Tool.of(profile)
+    rng = np.random.default_rng(11)
+    checked, bad = 0, []
+    for offset, previous in [((0, -1, 0), True), ((-1, 0, 0), False), ((-1, 1, 0), False), ((-1, -1, 0), False),
+                             ((0, 0, -1), False)]:
+        forbid, support, chain = tables.table(1, 1, offset, previous)
+        lift = np.array([0.0, 0.0, w if offset[2] < 0 else 0.0])
+        shift = np.array(offset, float) * w + lift
+        pairs = [(se, sc) for se in range(24) for sc in range(24)
+                 if tables.self_ok[1] >> se & 1 and tables.self_ok[1] >> sc & 1 and not forbid[se] >> sc & 1
+                 and (offset[2] == 0 or support[se] >> sc & 1)]
+        assert pairs, offset
+        for k in rng.choice(len(pairs), size=min(45, len(pairs)), replace=False):
+            se, sc = pairs[k]
+            e_moves, pe = _strokes(basic, se, w, profile.wire, shift)
+            c_moves, pc = _strokes(basic, sc, w, profile.wire, lift)
+            moves = list(e_moves)
+            if not chain[se] >> sc & 1:
+                top = pe[:, 2].max() + profile.nozzle.clearance_mm
+                hops = [pe[-1], (pe[-1][0], pe[-1][1], top), (pc[0][0], pc[0][1], top), pc[0]]
+                moves += [bf.Move(np.array(a, float), np.array(b, float), False) for a, b in zip(hops[:-1], hops[1:])]
+            moves += c_moves
+            n_e = len(bf.merge(e_moves))
+            rep = bf.check(moves, tool)
+            mine = [c for c in rep.collisions if c[4] < n_e <= c[0]]
+            if mine or rep.unsupported:
+                bad.append((offset, se, sc, bf.describe(rep, 1)))
+            checked += 1
+    assert checked > 150
+    assert not bad, bad[:3]
+
+
+def test_dense_sampling_finds_no_collision_in_a_small_dense_plan(tmp_path):
+    write_box(tmp_path, (16.0, 16.0, 8.0))
+    # Dense targets at 4 mm: the solver keeps what fits (configuration 3 does not at this
+    # size, under the planner's margin) and the result is clean under dense sampling.
+    job = write_job(tmp_path, "mesh: box.stl\nresolution: 4\ndefaults: {density: 0.75}\n"
+                    "grammar: {configurations: [0, 1, 2, 3]}\n")
+    p = Planned(job, tmp_path / "out")
+    assert_collision_free(p)
+
+
+def test_the_smallest_admitted_resolution_plans(tmp_path):
+    # The stock nozzle: 0.5 + 3·tan 45° = 3.5 mm of reach, 3.6 mm with the planner's 0.1 mm
+    # margin; that is the smallest R accepted, and it plans.
+    e = 3.6
+    write_box(tmp_path, (4 * e, 4 * e, 2 * e))
+    job = write_job(tmp_path, f"mesh: box.stl\nresolution: {e}\n")
+    loaded = load_job(job)
+    assert loaded.profile.nozzle.min_arxel_edge_mm == e
+    with pytest.raises(ArxelError, match="below the smallest printable arxel"):
+        load_job(write_job(tmp_path, f"mesh: box.stl\nresolution: {e - 0.01:.2f}\n", name="below.yaml"))
+    # Under the exact model an all-post lattice that far apart prints clean, so a solution exists.
+    moves, here = [], None
+    for k in range(2):
+        for i in range(4):
+            for j in range(4):
+                a = np.array([i * e, j * e, k * e])
+                if here is not None:
+                    top = e * (k + 1) + 1.0
+                    hops = [here, (here[0], here[1], top), (a[0], a[1], top), a]
+                    moves += [bf.Move(np.array(p, float), np.array(q, float), False) for p, q in zip(hops[:-1], hops[1:])]
+                moves.append(bf.Move(a, a + [0, 0, e], True))
+                here = a + [0, 0, e]
+    rep = bf.check(moves, bf.Tool.of(loaded.profile))
+    assert not rep.collisions and not rep.unsupported, bf.describe(rep)
+    p = Planned(job, tmp_path / "out")
+    assert_collision_free(p)
+
+
+def test_plan_of_small_dense_arxels_is_collision_free(tmp_path):
+    """4 mm arxels (R = 4) without the bare post: the solver must keep posts and short posts of
+    neighbours apart, and its G-code must pass both its own audit and the brute-force checker."""
+    write_box(tmp_path, (16.0, 16.0, 8.0))
+    job = write_job(tmp_path, "mesh: box.stl\nresolution: 4\ngrammar: {configurations: [1, 2, 3, 4, 5]}\n")
+    p = Planned(job, tmp_path / "out")
+    assert_solved_fields(p)
+    assert_collision_free(p)

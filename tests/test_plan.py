@@ -30,7 +30,8 @@ def test_plan_ulna_example_writes_grid_and_report(tmp_path):
     assert report["stages"]["discretise"]["seconds"] >= 0
     assert report["stages"]["toolpath"]["plugin"] == "arxeld.plugins.toolpath"
     assert isinstance(report["warnings"], list)
-    assert sorted(p.name for p in out.iterdir()) == ["grid.json", "grid.npz", "print.gcode", "report.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["arxels.obj", "grid.json", "grid.npz", "preview.png", "print.gcode", "report.json",
+                                                         "toolpath.obj"]
 
     # The extents after units and the 2/3 scale, and the origin at the scaled bounding-box minimum.
     raw = trimesh.load(MESHES / "ulna.stl")

@@ -15,7 +15,7 @@ from arxeld.profile import builtin_path
 def cube_job(tmp_path):
     """A 40 mm cube in cm (4 cm), R = 8 mm: 5 x 5 x 5 base cells, all inside.
 
-    Its profile has a short, fine nozzle (0.4 mm tip, 1 mm cone: posts need 1.2 mm of room)
+    Its profile has a short, fine nozzle (0.4 mm tip, 1 mm cone: posts need 1.3 mm of room)
     so that levels up to 2 are printable and subdivision itself is what is tested.
     """
     cube = trimesh.creation.box(extents=(4.0, 4.0, 4.0))
@@ -90,19 +90,21 @@ def test_highest_level_wins_and_attributes_follow_the_region(cube_job):
 
 
 def test_level_is_capped_by_the_nozzle_and_the_report_says_so(cube_job, tmp_path):
-    # R = 8 mm and posts that need 1.2 mm of room (0.2 mm tip radius + 1 mm cone at 45°):
+    # R = 8 mm and posts that need 1.3 mm of room (0.2 mm tip radius, the planner's 0.1 mm
+    # margin and a 1 mm cone at 45°):
     # level 3 (1 mm) is capped to level 2 (2 mm).
     job = cube_job("  - name: tip\n    sphere: {center: [10, 20, 30], radius: 0.5}\n    level: 3\n")
     report = _plan(job, tmp_path)
     assert report["subdivide"]["level_cap"] == 2
-    assert report["subdivide"]["min_arxel_edge_mm"] == 1.2
+    assert report["subdivide"]["min_arxel_edge_mm"] == 1.3
     assert report["subdivide"]["capped_base_arxels"] == 1
     assert report["arxels"]["by_level"] == {"0": 124, "2": 64}
     assert any("capped at level 2" in w and "'tip'" in w for w in report["warnings"])
 
 
 def test_default_nozzle_caps_at_the_cone_reach(tmp_path):
-    # The stock 45° cone with a 1 mm tip and 3 mm length reaches 3.5 mm sideways: two posts
+    # The stock 45° cone with a 1 mm tip and 3 mm length reaches 3.5 mm sideways (3.6 with the
+    # planner's margin): two posts
     # closer than that stand in each other's cone, so R = 8 mm stops at level 1 (4 mm).
     cube = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
     cube.export(tmp_path / "c.stl")
@@ -110,7 +112,7 @@ def test_default_nozzle_caps_at_the_cone_reach(tmp_path):
     job.write_text("mesh: c.stl\nresolution: 8\nregions:\n  - {name: all, box: {min: [-30, -30, -30], max: [30, 30, 30]}, "
                    "level: 2}\n")
     report = _plan(load_job(job), tmp_path)
-    assert report["subdivide"]["level_cap"] == 1 and report["subdivide"]["min_arxel_edge_mm"] == 3.5
+    assert report["subdivide"]["level_cap"] == 1 and report["subdivide"]["min_arxel_edge_mm"] == 3.6
     assert any("capped at level 1" in w for w in report["warnings"])
 
 

@@ -241,14 +241,24 @@ def test_audit_catches_a_fault_seeded_into_a_planned_gcode(box):
 
 
 def test_audit_cli_exit_code_and_lines(tmp_path):
-    for name, text in [("clean", CLEAN)] + [(k, v[0]) for k, v in SEEDED.items()]:
-        (tmp_path / f"{name}.gcode").write_text(text)
+    (tmp_path / "clean.gcode").write_text(CLEAN)
     r = run_cli("audit", tmp_path / "clean.gcode", "--profile", PROFILE)
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stdout + r.stderr
-    for kind, (_, line) in SEEDED.items():
-        f = tmp_path / f"{kind}.gcode"
-        r = run_cli("audit", f, "--profile", PROFILE)
-        assert r.returncode != 0 and "Traceback" not in r.stderr, (kind, r.stdout, r.stderr)
+    # All three faults in one file: outside, then floating (far from the post), then the collision.
+    faulty = HEAD + ("G0 X0 Y0 Z0\n"
+                     "G1 X0 Y0 Z10 E1 F300\n"          # 6: a post from the bed
+                     "G0 X0 Y0 Z12\nG0 X150 Y0 Z12\n"  # 8: beyond the 140 mm radius
+                     "G0 X30 Y0 Z5\n"
+                     "G1 X30 Y0 Z10 E2 F300\n"         # 10: printing starts 5 mm up, on nothing
+                     "G0 X30 Y0 Z12\nG0 X5 Y0 Z12\nG0 X5 Y0 Z2\n"
+                     "G0 X1 Y0 Z2\n")                  # 14: under the post's cone
+    f = tmp_path / "faulty.gcode"
+    f.write_text(faulty)
+    _, findings = audit(faulty, load_profile(PROFILE))
+    assert sorted((x.line, x.kind) for x in findings) == [(8, "outside"), (10, "floating"), (14, "collision")]
+    r = run_cli("audit", f, "--profile", PROFILE)
+    assert r.returncode != 0 and "Traceback" not in r.stderr, (r.stdout, r.stderr)
+    for line, kind in [(8, "outside"), (10, "floating"), (14, "collision")]:
         assert f"{f}:{line}: {kind}" in r.stdout, r.stdout
 
 
@@ -288,7 +298,7 @@ def test_print_time_of_a_gcode_is_the_sum_of_trapezoids_and_dwells():
 # --- the build volume ------------------------------------------------------------------------------
 
 def test_too_big_a_part_fails_with_a_suggested_scale(tmp_path):
-    trimesh.creation.box(extents=(300.0, 300.0, 300.0)).export(tmp_path / "big.stl")
+    trimesh.creation.box(extents=(300.0, 300.0, 40.0)).export(tmp_path / "big.stl")
     job = tmp_path / "job.yaml"
     job.write_text("mesh: big.stl\nresolution: 20\n")
     r = run_cli("plan", job, "--out", tmp_path / "out")
@@ -301,8 +311,6 @@ def test_too_big_a_part_fails_with_a_suggested_scale(tmp_path):
     assert not (tmp_path / "out" / "print.gcode").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="check_volume suggests scale / overshoot, but the grid is ceil(extent / R) "
-                   "cells, so the toolpath does not shrink in proportion: the suggested scale still does not fit")
 def test_the_suggested_scale_fits(tmp_path):
     trimesh.creation.box(extents=(300.0, 300.0, 20.0)).export(tmp_path / "big.stl")
     job = tmp_path / "job.yaml"

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ArxelError
 from ..grid import UNIT_CORNERS
 from .toolpath import TRAVEL, Toolpath
 
@@ -75,8 +74,11 @@ def write_arxels_obj(tp: Toolpath, grid, path: Path) -> None:
     _write(path, "\n".join(out) + "\n")
 
 
-def write_preview(tp: Toolpath, grid, path: Path, job_file) -> None:
-    """A 3D view of the printed strokes coloured by level, and a side view (needs matplotlib)."""
+def write_preview(tp: Toolpath, grid, path: Path) -> str | None:
+    """A 3D view of the printed strokes coloured by level, and a side view.
+
+    Returns a warning instead when matplotlib is missing: the plan itself does not need it.
+    """
     try:
         import matplotlib
 
@@ -85,8 +87,8 @@ def write_preview(tp: Toolpath, grid, path: Path, job_file) -> None:
         from mpl_toolkits.mplot3d.art3d import Line3DCollection
         from matplotlib.collections import LineCollection
     except ImportError:
-        raise ArxelError(job_file, "output.preview", "preview.png needs matplotlib, which is not installed",
-                         "pip install 'arxeld[preview]', or set output.preview: false") from None
+        return ("output.preview: preview.png needs matplotlib, which is not installed: pip install "
+                "'arxeld[preview]', or set output.preview: false")
     level = _leaf_level_per_move(tp, grid)
     printed = level >= 0
     prev = np.vstack([tp.start[None], tp.points[:-1]])
@@ -112,3 +114,4 @@ def write_preview(tp: Toolpath, grid, path: Path, job_file) -> None:
     fig.savefig(tmp)
     plt.close(fig)
     tmp.replace(path)
+    return None

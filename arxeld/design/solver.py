@@ -139,8 +139,8 @@ class PairTables:
         if key in self._tables:
             return self._tables[key]
         shift = np.asarray(offset, dtype=np.float64) * self.unit_mm
-        tip_pts, tip_sr, tip_first, tip_start, tip_end = _stack(self.shapes[w_c], 0.0, first=True)
-        q_pts, q_sr, q_last, _, _ = _stack(self.shapes[w_e], shift, first=False)
+        tip_pts, tip_sr, tip_first, tip_start, tip_end, tip_move = _stack(self.shapes[w_c], 0.0, first=True)
+        q_pts, q_sr, q_last, _, _, _ = _stack(self.shapes[w_e], shift, first=False)
         entries = np.array([s[1] for s in self.shapes[w_c]])
         exits = np.array([s[2] for s in self.shapes[w_e]]) + shift
         first_dir = np.array([s[4] for s in self.shapes[w_c]])
@@ -148,9 +148,10 @@ class PairTables:
         chained = chains(exits[:, None, :], last_dir[:, None, :], entries[None, :, :], first_dir[None, :, :]) \
             if previous \
             else np.zeros((N_SHAPES, N_SHAPES), bool)
-        # Move ids only serve the attachment exemption here: -2 tags e's last strand and the
-        # tips of c's first move, which stay attached to it where the two chain.
-        tips = Samples(tip_pts, np.zeros(len(tip_pts), np.int64), tip_start, tip_end)
+        # Printed move ids only serve the attachment exemption: -2 tags e's last strand, to
+        # which the tips of c's first move stay attached where the two chain. Tips keep one
+        # id per shape and stroke (what hit_pairs groups vertical strokes by).
+        tips = Samples(tip_pts, tip_move, tip_start, tip_end)
         printed = Samples(q_pts, np.where(q_last, -2, -3), q_pts, q_pts)
         collide = np.zeros((N_SHAPES, N_SHAPES), bool)
         if q_pts[:, 2].max() <= tip_pts[:, 2].min() + EPS_Z:  # all of e lies below c: support only
@@ -176,16 +177,19 @@ class PairTables:
 
 
 def _stack(per_shape: list, shift, first: bool):
-    """All shapes' samples of one width in one array: points, shape id, and a flag per point
-    (the shape's first move when ``first``, else its last move), with move starts and ends."""
-    pts, sr_of, flag, starts, ends = [], [], [], [], []
+    """All shapes' samples of one width in one array: points, shape id, a flag per point (the
+    shape's first move when ``first``, else its last move), move starts and ends, and an id
+    per shape and move."""
+    pts, sr_of, flag, starts, ends, ids = [], [], [], [], [], []
+    offset = 0
     for sr, (smp, _, _, n_moves, _, _) in enumerate(per_shape):
         pts.append(smp.points + shift)
         sr_of.append(np.full(len(smp.points), sr))
         flag.append(smp.move == (0 if first else n_moves - 1))
         starts.append(smp.start + shift), ends.append(smp.end + shift)
-    return (np.concatenate(pts), np.concatenate(sr_of), np.concatenate(flag), np.concatenate(starts),
-            np.concatenate(ends))
+        ids.append(smp.move + offset)
+        offset += n_moves
+    return tuple(np.concatenate(x) for x in (pts, sr_of, flag, starts, ends, ids))
 
 
 def unit(v: np.ndarray) -> np.ndarray:
@@ -259,9 +263,12 @@ class Solution:
 
 
 class Unsolvable(Exception):
-    def __init__(self, leaf: int, why: str):
+    """``why`` may name the blocking neighbour as ``{neighbour}``; ``neighbour`` is its row."""
+
+    def __init__(self, leaf: int, why: str, neighbour: int | None = None):
         self.leaf = leaf
         self.why = why
+        self.neighbour = neighbour
         super().__init__(why)
 
 
@@ -297,7 +304,7 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
     classes = leaf_class.tolist()
     backtracks = depth = max_seen = 0
     limit = max_backtracks if max_backtracks is not None else 200 * n + 200_000
-    first_failure: tuple[int, str] | None = None
+    first_failure: tuple | None = None
     report_every = max(1, n // 200)
     safe = [False] * n
     stuck = 0
@@ -334,8 +341,8 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
             continue
         # Dead end: collect who excluded the candidates, jump to the latest of them.
         if first_failure is None:
-            first_failure = (leaf, _why(leaf, cands[0], self_ok[leaf], on_bed[leaf], ptr[k], ptr[k + 1], e_list,
-                                        key_list, sr, forbid_t, support_t))
+            first_failure = _why(leaf, cands[0], self_ok[leaf], on_bed[leaf], ptr[k], ptr[k + 1], e_list, key_list,
+                                 sr, forbid_t, support_t)
         every = 0
         for s in cands:
             every |= 1 << s
@@ -393,27 +400,33 @@ def _candidates(ranked: list[int], k: int, by_pos, sr, ptr_l, e_list, key_list, 
     return out
 
 
-def _why(leaf, s, self_ok, on_bed, p0, p1, e_list, key_list, sr, forbid_t, support_t) -> str:
-    """Why candidate ``s`` (the best fit) of ``leaf`` is not allowed: itself, a neighbour, or no support."""
+def _why(leaf, s, self_ok, on_bed, p0, p1, e_list, key_list, sr, forbid_t, support_t) -> tuple:
+    """Why candidate ``s`` (the best fit) of ``leaf`` is not allowed: itself, a neighbour or
+    no support; as (leaf, reason, blocking neighbour's row or None)."""
     shape = f"shape {s // 4} rotation {90 * (s % 4)}"
     if not self_ok >> s & 1:
-        return f"its best fit, {shape}, hits its own strokes at this size, and no other candidate fits either"
+        return leaf, f"its best fit, {shape}, hits its own strokes at this size, and no other candidate fits", None
     for p in range(p0, p1):
-        if forbid_t[key_list[p]][sr[e_list[p]]] >> s & 1:
-            return (f"its best fit, {shape}, would bring the nozzle into leaf {e_list[p]} printed before it "
-                    f"(shape {sr[e_list[p]] // 4} rotation {90 * (sr[e_list[p]] % 4)}), and no other candidate fits "
-                    "either")
+        e = e_list[p]
+        if forbid_t[key_list[p]][sr[e]] >> s & 1:
+            return leaf, (f"its best fit, {shape}, would bring the nozzle into {{neighbour}}, printed before it as "
+                          f"shape {sr[e] // 4} rotation {90 * (sr[e] % 4)}, and no other candidate fits"), e
     if not on_bed:
-        return f"its best fit, {shape}, would start in mid-air (nothing printed below carries it), and no other " \
-               "candidate fits either"
-    return "no candidate shape fits"
+        return leaf, (f"its best fit, {shape}, would start in mid-air (nothing printed below carries it), and no "
+                      "other candidate fits"), None
+    return leaf, "no candidate shape fits", None
 
 
-def unsolvable_error(job_file, grid, leaf: int, why: str) -> ArxelError:
-    """The one-line error for a leaf that cannot be placed."""
+def unsolvable_error(job_file, grid, exc: Unsolvable) -> ArxelError:
+    """The one-line error for a leaf that cannot be placed, naming arxels as grid.json does."""
+    leaf = exc.leaf
     centre = grid.leaf_centres()[leaf]
     level = int(grid.leaves.level[leaf])
     size = grid.resolution_mm / 2 ** level
+    why = exc.why
+    if exc.neighbour is not None:
+        n = exc.neighbour
+        why = why.replace("{neighbour}", f"arxel {int(grid.leaves.index[n])} (level {int(grid.leaves.level[n])})")
     return ArxelError(job_file, "solve", f"arxel {int(grid.leaves.index[leaf])} (level {level}, {size:g} mm, centre "
                       f"[{centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}] mm) cannot be placed: {why}",
                       "use a coarser base resolution, a smaller level or region there, or a profile whose cone "

@@ -33,8 +33,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 EPS_Z = 0.001  # mm: a printed point must lie this far above the tip to count as above it
-STEP_MM = 0.5  # sampling step along moves: the tip is 1 mm across, so no strand slips between samples
-PLAN_MARGIN_MM = 0.05  # extra tip radius while planning
+STEP_MM = 0.25  # sampling step along moves
+PLAN_MARGIN_MM = 0.1  # extra tip radius while planning: covers sampling and the G-code's rounding
 
 
 @dataclass(frozen=True)
