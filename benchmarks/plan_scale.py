@@ -3,7 +3,7 @@ stage, and the fitted exponent of plan time against arxels.
 
 Each size runs in a fresh process on one core (OPENBLAS/OMP threads 1). The mesh is scaled up
 (R stays at the profile's 8 mm, above the smallest printable arxel) and printed on a profile
-with a build volume large enough for it. Usage: python benchmarks/plan_scale.py [--sizes 1e4 1e5 1e6]
+with a build volume large enough for it. Usage: python benchmarks/plan_scale.py [--sizes 1e4 1e5 1e6] [--no-gcode]
 """
 
 from __future__ import annotations
@@ -43,17 +43,17 @@ print(json.dumps({"leaves": report["arxels"]["leaves"], "total_s": total,
                   "seconds": {k: v["seconds"] for k, v in report["stages"].items() if "seconds" in v},
                   "peak_rss_mb_by_stage": {k: round(v / 1024, 1) for k, v in peak.items()},
                   "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-                  "fidelity": report["solve"]["fidelity"], "audit": report["audit"]}))
+                  "fidelity": report["solve"]["fidelity"], "audit": report.get("audit")}))
 """
 
 
-def run(scale: float, work: Path) -> dict:
+def run(scale: float, work: Path, gcode: bool = True) -> dict:
     profile = yaml.safe_load((ROOT / "profiles" / "generic-marlin-delta.yaml").read_text())
     profile["machine"] = {"kind": "delta", "build_radius_mm": 100000.0, "build_height_mm": 100000.0}
     (work / "big.yaml").write_text(yaml.safe_dump(profile))
     job = work / f"job-{scale:g}.yaml"
     job.write_text(yaml.safe_dump({"mesh": str(MESH), "units": "m", "scale": scale, "resolution": 8,
-                                   "profile": "big.yaml", "output": {"grid_json": True, "obj": False}}))
+                                   "profile": "big.yaml", "output": {"grid_json": True, "obj": False, "gcode": gcode}}))
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = ["taskset", "-c", "0"] if subprocess.run(["which", "taskset"], capture_output=True).returncode == 0 else []
     res = subprocess.run(cmd + [sys.executable, "-c", CHILD, str(job), str(work / f"out-{scale:g}")],
@@ -66,6 +66,7 @@ def run(scale: float, work: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", nargs="+", type=float, default=[1e4, 1e5, 1e6])
+    ap.add_argument("--no-gcode", action="store_true", help="stop before writing and auditing G-code")
     args = ap.parse_args()
     per_scale3 = 30.0  # calibrated below
     with tempfile.TemporaryDirectory() as tmp:
@@ -75,11 +76,11 @@ def main() -> None:
         rows = []
         for target in args.sizes:
             scale = (target / per_scale3) ** (1 / 3)
-            r = run(scale, work)
+            r = run(scale, work, gcode=not args.no_gcode)
             rows.append(r)
             print(f"{r['leaves']:>9,} arxels  {r['total_s']:7.1f} s  peak {r['peak_rss_mb']:7.0f} MB  "
-                  f"fidelity {r['fidelity']:.3f}  audit {r['audit']['collisions']}/{r['audit']['floating']}/"
-                  f"{r['audit']['outside']}", flush=True)
+                  f"fidelity {r['fidelity']:.3f}" + (f"  audit {r['audit']['collisions']}/{r['audit']['floating']}/"
+                                                     f"{r['audit']['outside']}" if r["audit"] else ""), flush=True)
             print("    seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in r["seconds"].items()))
             print("    peak MB after: " + ", ".join(f"{k} {v:.0f}" for k, v in r["peak_rss_mb_by_stage"].items()))
         n = np.array([r["leaves"] for r in rows], float)

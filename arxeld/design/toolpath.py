@@ -135,29 +135,29 @@ def gcode(tp: Toolpath, grid, profile) -> str:
     de = np.where(travel, 0.0, length * per_mm * flows[k] * tp.flow)
     e = np.cumsum(de)
     feed = np.where(travel, profile.speeds_mm_s.travel, speeds[k] * tp.speed) * 60
-    x = np.char.mod("%.3f", tp.points[:, 0])
-    y = np.char.mod("%.3f", tp.points[:, 1])
-    z = np.char.mod("%.3f", tp.points[:, 2])
-    head = np.where(travel, "G0 X", "G1 X")
-    body = np.char.add(np.char.add(np.char.add(np.char.add(head, x), " Y"), y), np.char.add(" Z", z))
-    ecol = np.where(travel, "", np.char.add(" E", np.char.mod("%.5f", e)))
-    feed_col = np.char.add(" F", np.char.mod("%d", np.rint(feed).astype(np.int64)))
-    out = np.char.add(np.char.add(body, ecol), feed_col).astype(object)
+    # The numbers are arrays; the text is one %-format per line. numpy's string functions
+    # format element by element too, and measured slower by an order of magnitude.
     w = profile.wire
-    dwell = np.array([0.0, w.dwell_up_s, w.dwell_down_s, w.dwell_flat_s])[k] * ~travel
-    out += np.where(dwell > 0, np.char.add("\nG4 P", np.char.mod("%d", np.rint(dwell * 1000).astype(np.int64))), "")
+    dwell_ms = np.rint(np.array([0.0, w.dwell_up_s, w.dwell_down_s, w.dwell_flat_s])[k] * ~travel * 1000).astype(int)
     r = w.retract_mm
-    e_text = np.char.mod("%.5f", e)
-    back_text = np.char.mod("%.5f", e - r)
-    retract = np.char.add(np.char.add("G1 E", back_text), " F1800")
-    prime = np.char.add(np.char.add("G1 E", e_text), " F1800")
-    out += np.where(tp.retract_after & (r > 0), np.char.add(np.char.add("\n", retract), np.char.add("\n", prime)), "")
-    out = np.where(tp.retract_before, np.char.add(retract, "\n"), "").astype(object) + out
-    out += np.where(tp.prime_after, np.char.add("\n", prime), "")
-    has = tp.leaf_at >= 0
-    comment = np.full(len(out), "", dtype=object)
-    leaf = tp.leaf_at[has]
-    comment[has] = np.char.add(np.char.add("; arxel ", np.char.mod("%d", grid.leaves.index[leaf])),
-                               np.char.add(" level ", np.char.add(np.char.mod("%d", grid.leaves.level[leaf]), "\n")))
-    out = comment + out
-    return "\n".join(["; arxeld spatial-printing G-code", start, "G92 E0", *out.tolist(), end, ""])
+    retract_after = tp.retract_after & (r > 0)
+    special = np.flatnonzero((dwell_ms > 0) | retract_after | tp.retract_before | tp.prime_after | (tp.leaf_at >= 0))
+    rows = zip(tp.points[:, 0].tolist(), tp.points[:, 1].tolist(), tp.points[:, 2].tolist(), e.tolist(),
+               np.rint(feed).astype(np.int64).tolist())
+    out = [("G0 X%.3f Y%.3f Z%.3f F%d" % (x, y, z, f)) if t else ("G1 X%.3f Y%.3f Z%.3f E%.5f F%d" % (x, y, z, ee, f))
+           for t, (x, y, z, ee, f) in zip(travel.tolist(), rows)]
+    index, level = grid.leaves.index, grid.leaves.level
+    for i in special.tolist():  # the few lines with something before or after them
+        before, after = [], []
+        if tp.leaf_at[i] >= 0:
+            before.append("; arxel %d level %d" % (index[tp.leaf_at[i]], level[tp.leaf_at[i]]))
+        if tp.retract_before[i]:
+            before.append("G1 E%.5f F1800" % (e[i] - r))
+        if dwell_ms[i] > 0:
+            after.append("G4 P%d" % dwell_ms[i])
+        if retract_after[i]:
+            after += ["G1 E%.5f F1800" % (e[i] - r), "G1 E%.5f F1800" % e[i]]
+        if tp.prime_after[i]:
+            after.append("G1 E%.5f F1800" % e[i])
+        out[i] = "\n".join(before + [out[i]] + after)
+    return "\n".join(["; arxeld spatial-printing G-code", start, "G92 E0", *out, end, ""])
