@@ -50,7 +50,6 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
 
     ``allow_import=False`` (the daemon) lets ``stages:`` name only installed plugins.
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
     chosen = resolve_stages(pm, job.job.stages.model_dump(exclude_none=True), job.path, allow_import)
     grammars = collect_grammars(pm, job.profile.nozzle.cone_half_angle_deg)
     stages: dict[str, dict] = {}
@@ -65,6 +64,8 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
         name, caller = chosen[stage]
         if grid is None and stage != "discretise":
             raise ArxelError(job.path, f"stages.{stage}", "an earlier stage produced no grid", "check the discretise plugin")
+        if stage == "toolpath":  # the first stage that writes; a plan refused earlier leaves nothing
+            out_dir.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         within = (lambda done, total, i=i, stage=stage: progress(stage, i + done / max(total, 1), steps)) \
             if progress else (lambda done, total: None)
@@ -75,6 +76,7 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
         grid = result
         stages[stage] = {"seconds": round(time.perf_counter() - t0, 6), "plugin": name}
     report = build_report(job, grid, stages)
+    out_dir.mkdir(parents=True, exist_ok=True)
     if job.job.output.grid_json and grid is not None and grid.leaves is not None:
         on_chunk = (lambda done, total: progress(GRID_JSON, len(STAGES) + done / total, steps)) if progress else None
         write_grid_json(grid, out_dir / GRID_JSON, progress=on_chunk)

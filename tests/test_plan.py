@@ -79,3 +79,14 @@ def test_unreadable_mesh_is_one_line_exit_2(tmp_path):
     result = run_cli("plan", job, "--out", tmp_path / "out")
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert result.stderr.startswith(f"error: {job}: mesh: ")
+
+
+def test_a_grid_over_the_cell_limit_is_refused_before_allocating(tmp_path):
+    job = tmp_path / "job.yaml"
+    job.write_text(f"mesh: {MESHES / 'ulna.stl'}\nunits: m\nscale: 100000\nresolution: 8\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out", timeout=60)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    line = result.stderr.strip()
+    assert line.startswith(f"error: {job}: scale: the base grid would have ") and "over the limit of 50,000,000" in line
+    suggested = float(line.split("use scale: ")[1].split(" ")[0])
+    assert 0 < suggested < 100000 and not (tmp_path / "out").exists()
