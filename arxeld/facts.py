@@ -25,3 +25,5 @@ PREVIEW_PNG = "preview.png"
 TOOLPATH_OBJ = "toolpath.obj"
 ARXELS_OBJ = "arxels.obj"
 ERROR_TXT = "error.txt"  # the daemon's planner worker: the one-line reason a plan failed
+# Everything a plan writes (the runner clears these before planning into a folder again).
+ARTIFACTS = (GRID_JSON, GRID_NPZ, REPORT_JSON, PRINT_GCODE, PREVIEW_PNG, TOOLPATH_OBJ, ARXELS_OBJ)

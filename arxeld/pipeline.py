@@ -12,7 +12,7 @@ import pluggy
 
 from .errors import ArxelError
 from .design.grammar import validate as validate_grammar
-from .facts import GRID_JSON, GRID_NPZ, REPORT_JSON, STAGES
+from .facts import ARTIFACTS, GRID_JSON, GRID_NPZ, REPORT_JSON, STAGES
 from .gridjson import write_grid_json, write_grid_npz
 from .job import LoadedJob
 from .pluginmanager import resolve_stages
@@ -51,6 +51,8 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
     ``allow_import=False`` (the daemon) lets ``stages:`` name only installed plugins.
     """
     chosen = resolve_stages(pm, job.job.stages.model_dump(exclude_none=True), job.path, allow_import)
+    for name in ARTIFACTS:  # an earlier plan's files must not pass for this one's
+        (out_dir / name).unlink(missing_ok=True)
     grammars = collect_grammars(pm, job.profile.nozzle.cone_half_angle_deg)
     stages: dict[str, dict] = {}
     grid = None

@@ -25,8 +25,8 @@ def plan_relations(job, grid) -> tuple[Layout, Relations]:
     """The layout and the neighbour relations a grid is solved (and budgeted) with."""
     nozzle = Nozzle.from_profile(job.profile, margin=PLAN_MARGIN_MM)
     layout = Layout.of(grid)
-    pairs = neighbour_pairs(layout, grid.shape, nozzle.reach)
     tables = PairTables(grid.grammar, job.profile.wire, nozzle, layout.unit_mm, sorted(set(layout.width.tolist())))
+    pairs = neighbour_pairs(layout, grid.shape, nozzle.reach, tables.pad_mm)
     return layout, Relations(layout, pairs, tables)
 
 

@@ -3,9 +3,10 @@
 A base cell whose centre lies in a region is split into 8^level children whether its own
 centre is inside the mesh or not: a cell that crosses the surface is exactly where finer
 arxels pay. A child is kept only where its own centre is inside (the inside test at the
-child's level, over the box of the refined cells). Base cells that nothing stands on from
-below get *support* arxels under them, down to the bed, since spatial printing cannot start
-a stroke in mid-air; the job's ``supports: false`` turns them off.
+child's level). Spatial printing cannot start a stroke in mid-air, so *support* arxels fill
+the empty cells under anything that holds arxels, down to the bed, and the empty child
+positions of a refined cell under a kept child or under whatever stands on the cell; the
+job's ``supports: false`` turns them off.
 
 Rows are stable leaf ids (base cell, then child in x-fastest order); the print order is the
 solver's ``order`` field, not the row order.
@@ -44,15 +45,25 @@ def _below(occupied: np.ndarray, axis: int) -> np.ndarray:
     return out & ~occupied
 
 
-def _children_inside(grid, base_ijk: np.ndarray, level: int) -> np.ndarray:
-    """For base cells ``base_ijk`` refined to ``level``: (cells, 8^level) child centre inside."""
+def _children_inside(grid, base_ijk: np.ndarray, level: int, chunk: int = 64) -> np.ndarray:
+    """For base cells ``base_ijk`` refined to ``level``: (cells, 8^level) child centre inside.
+
+    The inside test runs on the box of each run of ``chunk`` cells (consecutive flat
+    indices, so a short stretch of one column or row), never on the box of all of them,
+    which regions at opposite ends of a part would make as large as the whole grid.
+    """
     s = 1 << level
-    lo, hi = base_ijk.min(axis=0), base_ijk.max(axis=0) + 1
-    shape = tuple(int(v) for v in (hi - lo) * s)
+    out = np.zeros((len(base_ijk), s ** 3), dtype=bool)
+    offsets = _child_offsets(level)
     res = grid.resolution_mm / s
-    inside, _ = inside_cells(grid.triangles - lo * grid.resolution_mm, res, shape, grid.closed)
-    ijk = (base_ijk - lo)[:, None, :] * s + _child_offsets(level)[None]
-    return inside[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+    for a in range(0, len(base_ijk), chunk):
+        part = base_ijk[a:a + chunk]
+        lo, hi = part.min(axis=0), part.max(axis=0) + 1
+        shape = tuple(int(v) for v in (hi - lo) * s)
+        inside, _ = inside_cells(grid.triangles - lo * grid.resolution_mm, res, shape, grid.closed)
+        ijk = (part - lo)[:, None, :] * s + offsets[None]
+        out[a:a + chunk] = inside[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+    return out
 
 
 @hookimpl
@@ -90,30 +101,37 @@ def arxel_subdivide(job, grid):
     if est > job.limits.max_leaves:
         raise ArxelError(job.path, "regions", f"subdivision would make up to {est:,} arxels, over the limit of "
                          f"{job.limits.max_leaves:,}", "lower the regions' levels or sizes, or raise the limit")
-    for lv in np.unique(level_all[candidates]):  # at most MAX_LEVEL + 1 iterations
-        sel = candidates[level_all[candidates] == lv]
-        ijk = base_ijk_all[level_all[candidates] == lv]
-        s = 1 << int(lv)
-        offsets = _child_offsets(int(lv))
-        if lv == 0:
-            keep = inside_flat[sel][:, None]
+    groups = []  # per level: base cells, their ijk, and which children are inside
+    for lv in np.unique(level_all[candidates]).tolist():  # at most MAX_LEVEL + 1 iterations
+        pick = level_all[candidates] == lv
+        sel, ijk = candidates[pick], base_ijk_all[pick]
+        keep = inside_flat[sel][:, None] if lv == 0 else _children_inside(grid, ijk, lv)
+        groups.append((lv, sel, ijk, keep))
+    holds = np.zeros(grid.inside.size, dtype=bool)
+    for _, sel, _, keep in groups:
+        holds[sel[keep.any(axis=1)]] = True
+    holds = holds.reshape(grid.shape)
+    # Supports: empty base cells under any cell that holds leaves, down to the bed; and in a
+    # refined cell, every empty child position below a kept child, or below its top when
+    # something stands above the cell.
+    supports = job.job.supports
+    above = np.zeros_like(holds)
+    above[:, :, :-1] = np.flip(np.logical_or.accumulate(np.flip(holds, axis=2), axis=2), axis=2)[:, :, 1:]
+    above = above.ravel()
+    for lv, sel, ijk, keep in groups:
+        s = 1 << lv
+        if lv == 0 or not supports:
             prop = np.zeros_like(keep)
         else:
-            keep = _children_inside(grid, ijk, int(lv))
-            # Children with no child below them inside their base cell get support children.
-            prop = _below(keep.reshape(-1, s, s, s), axis=1).reshape(keep.shape) if job.job.supports \
-                else np.zeros_like(keep)
+            cube = keep.reshape(-1, s, s, s)  # (cell, z, y, x)
+            topped = np.concatenate([cube, np.repeat(above[sel][:, None, None, None], s * s).reshape(-1, 1, s, s)],
+                                    axis=1)
+            prop = _below(topped, axis=1)[:, :s].reshape(keep.shape)
         cell, child = np.nonzero(keep | prop)
-        child_ijk = ijk[cell] * s + offsets[child]
+        child_ijk = ijk[cell] * s + _child_offsets(lv)[child]
         index = np.ravel_multi_index(child_ijk.T, (nx * s, ny * s, nz * s))
         parts.append((sel[cell], np.full(len(cell), lv), index, prop[cell, child]))
-
-    # Supports: empty base cells under any cell that holds leaves, down to the bed.
-    holds = np.zeros(grid.inside.size, dtype=bool)
-    for base, _, _, _ in parts:
-        holds[base] = True
-    holds = holds.reshape(grid.shape)
-    support = _below(holds, axis=2) if job.job.supports else np.zeros_like(holds)
+    support = _below(holds, axis=2) if supports else np.zeros_like(holds)
     sup_flat = np.flatnonzero(support)
     sup_ijk = np.stack(np.unravel_index(sup_flat, grid.shape), axis=-1)
     parts.append((sup_flat, np.zeros(len(sup_flat), np.int64), np.ravel_multi_index(sup_ijk.T, grid.shape),

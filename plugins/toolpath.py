@@ -10,6 +10,7 @@ from arxeld.design.toolpath import build, check_volume, gcode
 from arxeld.errors import ArxelError
 from arxeld.gcode.audit import audit
 from arxeld.gcode.estimate import print_seconds
+from arxeld.gcode.lines import too_long_lines
 from arxeld.hookspecs import hookimpl
 
 
@@ -24,11 +25,21 @@ def arxel_toolpath(job, grid, out_dir):
     tp = build(grid, profile)
     check_volume(tp, grid, profile, job.path, job.job.scale)
     text = gcode(tp, grid, profile)
-    too_long = [i for i, line in enumerate(text.splitlines(), 1)
-                if len(line.split(";", 1)[0].strip()) + 20 > profile.firmware.max_cmd_size]
-    if too_long:
-        raise ArxelError(job.path, "profile", f"G-code line {too_long[0]} is longer than the firmware takes",
+    for number, length in too_long_lines(text.splitlines(), profile.firmware.max_cmd_size):
+        raise ArxelError(job.path, "profile", f"G-code line {number} takes {length} bytes numbered, more than the "
+                         f"firmware's {profile.firmware.max_cmd_size}",
                          "raise firmware.max_cmd_size in the profile if the firmware allows it")
+    # Audit before anything is written: a plan that fails it leaves no G-code to print.
+    replayed, findings = audit(text, profile)
+    counts = {"collisions": sum(f.kind == "collision" for f in findings),
+              "floating": sum(f.kind == "floating" for f in findings),
+              "outside": sum(f.kind == "outside" for f in findings)}
+    grid.info["audit"] = counts | {"first": [f"line {f.line}: {f.kind}: {f.detail}" for f in findings[:5]]}
+    if findings:
+        first = findings[0]
+        raise ArxelError(job.path, f"print.gcode line {first.line}", f"the audit of the planned G-code found "
+                         f"{len(findings)} problem(s), first: {first.kind}: {first.detail}",
+                         "this is a planner bug: please report it with the job; nothing was written")
     path = out_dir / facts.PRINT_GCODE
     tmp = path.with_suffix(".gcode.tmp")
     tmp.write_text(text, encoding="ascii")
@@ -39,18 +50,9 @@ def arxel_toolpath(job, grid, out_dir):
         write_arxels_obj(tp, grid, out_dir / facts.ARXELS_OBJ)
     if out.preview and (missing := write_preview(tp, grid, out_dir / facts.PREVIEW_PNG)):
         grid.warnings.append(missing)
-    replayed, findings = audit(text, profile)
-    counts = {"collisions": sum(f.kind == "collision" for f in findings),
-              "floating": sum(f.kind == "floating" for f in findings),
-              "outside": sum(f.kind == "outside" for f in findings)}
-    grid.info["audit"] = counts | {"first": [f"line {f.line}: {f.kind}: {f.detail}" for f in findings[:5]]}
     grid.info["estimate"] = {"print_s": round(print_seconds(replayed, profile), 1),
                              "filament_mm": round(replayed.extruded_mm, 3),
                              "mass_g": round(mass_g(profile, replayed.extruded_mm), 3)}
     grid.info["path"] = {"printed_mm": round(replayed.printed_mm, 3), "travel_mm": round(replayed.travel_mm, 3),
                          "retracts": replayed.retracts, "gcode_lines": text.count("\n")}
-    if findings:
-        first = findings[0]
-        raise ArxelError(path, f"line {first.line}", f"the audit found {len(findings)} problem(s), first: {first.kind}: "
-                         f"{first.detail}", "report this as a planner bug; see report.json audit.first")
     return grid

@@ -48,7 +48,6 @@ gcode:
     G28
     M190 S{bed_c}
     M109 S{hotend_c}
-    G92 E0
   end: |
     M104 S0
     M140 S0

@@ -44,10 +44,10 @@ def rotate(points: np.ndarray, degrees: int) -> np.ndarray:
 
 
 def stroke_kinds(points: np.ndarray) -> np.ndarray:
-    """Kind index (into KINDS) of each segment of a polyline: up, down or flat (bottom at z=0)."""
+    """Kind index (into KINDS) of each segment of a polyline: up, down or flat. Whether a flat
+    stroke is a bottom one, on the bed, only the toolpath knows."""
     dz = np.diff(points[:, 2])
-    flat_kind = np.where((np.abs(points[:-1, 2]) < TOL) & (np.abs(points[1:, 2]) < TOL), 0, 3)
-    return np.where(dz > TOL, 1, np.where(dz < -TOL, 2, flat_kind))
+    return np.where(dz > TOL, 1, np.where(dz < -TOL, 2, 3))
 
 
 def on_path(point: np.ndarray, path: np.ndarray) -> bool:

@@ -30,8 +30,6 @@ from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear
 from .grammar import N_SHAPES, Grammar
 from .wire import commanded
 
-# Commanded strokes may leave their cube by the wire strategy's compensation: pad boxes.
-BOX_PAD_MM = 1.5
 
 
 @dataclass
@@ -60,10 +58,13 @@ class Layout:
         return cls(grid.resolution_mm / (1 << top), origin, width, base, order, by_position)
 
 
-def neighbour_pairs(layout: Layout, grid_shape: tuple[int, int, int], reach_mm: float) -> tuple[np.ndarray, np.ndarray]:
+def neighbour_pairs(layout: Layout, grid_shape: tuple[int, int, int], reach_mm: float,
+                    pad_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """All (earlier e, later c) leaf pairs that can interact, sorted by c's position.
 
-    A pair interacts when e's padded box comes within the nozzle's reach of c's sideways and
+    Boxes are padded by ``pad_mm``, how far commanded strokes leave their cube (the wire
+    strategy's compensation; ``PairTables.pad_mm``). A pair interacts when e's padded box
+    comes within the nozzle's reach of c's sideways and
     rises above c's bottom (a possible collision), or touches c's bottom from below (a
     possible support). Vectorised over leaves, one pass per neighbouring base cell offset.
     """
@@ -74,8 +75,8 @@ def neighbour_pairs(layout: Layout, grid_shape: tuple[int, int, int], reach_mm: 
     base_flat = np.ravel_multi_index(layout.base_ijk.T, grid_shape)
     by_base = np.argsort(base_flat, kind="stable")
     starts = np.searchsorted(base_flat[by_base], np.arange(nx * ny * nz + 1))
-    m = 1 + int(np.ceil((reach_mm + 2 * BOX_PAD_MM) / (layout.unit_mm * int(layout.width.max()))))
-    pad = BOX_PAD_MM / layout.unit_mm
+    m = 1 + int(np.ceil((reach_mm + 2 * pad_mm) / (layout.unit_mm * int(layout.width.max()))))
+    pad = pad_mm / layout.unit_mm
     reach = reach_mm / layout.unit_mm
     lo, hi = layout.origin.astype(np.float64), (layout.origin + layout.width[:, None]).astype(np.float64)
     es, cs = [], []
@@ -122,6 +123,9 @@ class PairTables:
                 per.append((smp, pts[0], pts[-1], len(pts) - 1, unit(pts[1] - pts[0]), unit(pts[-1] - pts[-2])))
             self.shapes[w] = per
         self._tables: dict[tuple, tuple[list[int], list[int], list[int]]] = {}
+        # How far any commanded point leaves its own cube, at any width (plus a hair).
+        self.pad_mm = 1e-6 + max((float(max(-smp.points.min(), (smp.points - w * unit_mm).max(), 0.0))
+                                  for w, per in self.shapes.items() for smp, *_ in per), default=0.0)
         self.self_ok = {w: self._self_ok(w) for w in widths}
 
     def _self_ok(self, w: int) -> int:
@@ -429,5 +433,6 @@ def unsolvable_error(job_file, grid, exc: Unsolvable) -> ArxelError:
         why = why.replace("{neighbour}", f"arxel {int(grid.leaves.index[n])} (level {int(grid.leaves.level[n])})")
     return ArxelError(job_file, "solve", f"arxel {int(grid.leaves.index[leaf])} (level {level}, {size:g} mm, centre "
                       f"[{centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}] mm) cannot be placed: {why}",
-                      "use a coarser base resolution, a smaller level or region there, or a profile whose cone "
+                      "use a coarser base resolution, a smaller level or region there, more grammar.configurations "
+                      "(denser ones carry finer arxels), supports: true, or a profile whose cone "
                       "(cone_half_angle_deg, tip_outer_diameter_mm, cone_length_mm) reaches less far")

@@ -4,7 +4,8 @@ Leaves are walked in solved order; each shape's commanded strokes (``wire.comman
 placed at the leaf, the object centred on the bed at the delta's origin with its lowest
 floor on the bed. Where a leaf's entry is the previous leaf's exit the path continues;
 elsewhere the nozzle retracts (beyond the profile's minimum travel), rises above everything
-printed so far, moves over and comes straight down (the solver proved that descent clear).
+printed so far, moves over and comes straight down. The solver checked the arxel's entry,
+the lowest point of that descent; the audit checks the whole travel.
 """
 
 from __future__ import annotations

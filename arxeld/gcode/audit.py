@@ -16,7 +16,8 @@ from scipy.spatial import cKDTree
 
 from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves
 
-_WORD = re.compile(r"([A-Z])([-+]?\d*\.?\d+)")
+_COMMAND = re.compile(r"\s*([GM]\d+)")
+_WORD = re.compile(r"([A-Z])\s*([-+]?\d*\.?\d+)")
 
 
 @dataclass
@@ -37,6 +38,7 @@ class Replay:
 def replay(text: str) -> Replay:
     """Positions, printing state, line numbers and feeds of every motion command."""
     x = y = z = e = f = 0.0
+    ox = oy = oz = 0.0  # physical minus logical position, set by G92
     absolute, e_absolute = True, True
     points, extruding, lines, feeds = [(0.0, 0.0, 0.0)], [], [], []
     extruded = dwell = 0.0
@@ -45,11 +47,15 @@ def replay(text: str) -> Replay:
         code = raw.split(";", 1)[0].strip().upper()
         if not code:
             continue
-        head, _, rest = code.partition(" ")
-        words = dict(_WORD.findall(rest))
-        if head in ("G0", "G1", "G00", "G01"):
-            nx, ny, nz = (float(words[k]) + (0.0 if absolute else v) if k in words else v
-                          for k, v in (("X", x), ("Y", y), ("Z", z)))
+        command = _COMMAND.match(code)
+        if command is None:
+            continue
+        head = command[1][0] + str(int(command[1][1:]))  # G01 and G1 alike
+        words = dict(_WORD.findall(code[command.end():]))
+        if head in ("G0", "G1"):
+            # Logical coordinates plus the G92 offset are where the nozzle goes.
+            nx, ny, nz = (float(words[k]) + (off if absolute else v) if k in words else v
+                          for k, v, off in (("X", x, ox), ("Y", y, oy), ("Z", z, oz)))
             if "F" in words:
                 f = float(words["F"]) / 60
             de = 0.0
@@ -66,9 +72,10 @@ def replay(text: str) -> Replay:
             lines.append(n)
             feeds.append(f)
             x, y, z = nx, ny, nz
-        elif head == "G92":
+        elif head == "G92":  # sets the logical position; the nozzle does not move
             e = float(words.get("E", e))
-            x, y, z = (float(words.get(k, v)) for k, v in (("X", x), ("Y", y), ("Z", z)))
+            ox, oy, oz = (v - float(words[k]) if k in words else off
+                          for k, v, off in (("X", x, ox), ("Y", y, oy), ("Z", z, oz)))
         elif head in ("G90", "G91"):
             absolute = head == "G90"
         elif head in ("M82", "M83"):
