@@ -72,6 +72,8 @@ def _fix_for(err: dict, model: type[pydantic.BaseModel]) -> str:
         return "remove it; allowed keys here: " + ", ".join(allowed) if allowed else "remove it"
     if kind == "missing":
         return f"add '{loc[-1]}'" if loc else "add the missing key"
+    if kind == "finite_number":
+        return "use a finite number (.inf and .nan are not sizes or coordinates)"
     if kind in ("literal_error", "enum"):
         return "use " + err.get("ctx", {}).get("expected", "one of the allowed values")
     ctx = err.get("ctx") or {}

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, create_model,
 
 from .errors import ArxelError, load_yaml, validate
 from .facts import STAGES
-from .profile import Profile, load_profile
+from .profile import Profile, builtin_names, load_profile
 
 UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".3mf")
@@ -26,14 +26,29 @@ Fraction = Annotated[float, Field(ge=0, le=1)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def inside(path: Path, folder: Path) -> bool:
+    """Whether ``path`` (symlinks followed) lies inside ``folder``; an unresolvable path does not."""
+    try:
+        return path.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError, ValueError):
+        return False
 
 
 def _existing_mesh(value: str, info: ValidationInfo) -> str:
-    base = (info.context or {}).get("base_dir")
+    context = info.context or {}
+    base, confine = context.get("base_dir"), context.get("confine_to")
     path = Path(value) if base is None or Path(value).is_absolute() else Path(base) / value
     if Path(value).suffix.lower() not in MESH_SUFFIXES:
         raise ValueError(f"'{value}' is not a mesh format arxeld reads; use one of {', '.join(MESH_SUFFIXES)}")
+    if confine is not None:
+        # Checked before existence, with one message either way: a refusal must not tell
+        # whether a file outside the upload exists.
+        if not inside(path, confine) or not path.is_file():
+            raise ValueError(f"'{value}' is not a file of this job's upload; the daemon opens only uploaded files")
+        return value
     if base is not None and not path.is_file():
         raise ValueError(f"mesh file '{path}' not found; paths are relative to the job file")
     return value
@@ -188,10 +203,19 @@ class LoadedJob:
         return self.job.resolution or self.profile.resolution_mm
 
 
-def load_job(path: str | Path, limits: PlanLimits = PlanLimits()) -> LoadedJob:
-    """Read, validate and resolve a job file; any problem is an ArxelError naming file and key."""
+def load_job(path: str | Path, limits: PlanLimits = PlanLimits(), confine_to: Path | None = None) -> LoadedJob:
+    """Read, validate and resolve a job file; any problem is an ArxelError naming file and key.
+
+    With ``confine_to`` (the daemon passes a job's upload folder), the mesh, region meshes and
+    profile must resolve inside that folder, or the profile must be a built-in name: a job
+    must not make the daemon read, or tell anything about, a file that was not uploaded with it.
+    """
     path = Path(path).resolve()
-    job = validate(Job, load_yaml(path), path, context={"base_dir": path.parent})
+    job = validate(Job, load_yaml(path), path, context={"base_dir": path.parent, "confine_to": confine_to})
+    if confine_to is not None and job.profile not in builtin_names() and not (
+            inside(path.parent / job.profile, confine_to) and (path.parent / job.profile).is_file()):
+        raise ArxelError(path, "profile", f"'{job.profile}' is neither a built-in profile nor a file of this job's "
+                         "upload", "use one of " + ", ".join(builtin_names()) + " or upload the profile with the job")
     profile = load_profile(job.profile, base_dir=path.parent, referrer=path)
     loaded = LoadedJob(job, path, profile, limits)
     if loaded.resolution_mm < profile.nozzle.min_arxel_edge_mm:

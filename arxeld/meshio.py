@@ -19,7 +19,13 @@ def load_mesh(path: Path, mm_per_unit: float, key: str = "mesh", job_file: Path 
                          "export it again as STL, OBJ, PLY, OFF or 3MF") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ArxelError(job_file, key, f"mesh '{path}' has no triangles", "export a closed surface mesh")
+    if not np.isfinite(mesh.vertices).all():
+        raise ArxelError(job_file, key, f"mesh '{path}' has vertices that are not finite numbers",
+                         "export the mesh again")
     mesh.apply_scale(mm_per_unit)
+    if float(np.min(mesh.extents)) <= 0 or (mesh.is_watertight and abs(mesh.volume) <= 0):
+        raise ArxelError(job_file, key, f"mesh '{path}' encloses no volume (it is flat or degenerate)",
+                         "export a closed surface mesh of a solid")
     if mesh.is_watertight and mesh.is_winding_consistent and mesh.volume < 0:
         mesh.invert()  # inside-out export: flip so that the enclosed volume counts as inside
     return mesh
