@@ -128,7 +128,7 @@ def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with ever
     from .facts import FINAL_STATES as FINAL
 
     sock = socket or paths.socket_path()
-    job = client.call(sock, "POST", "/jobs", client.upload_for(file) | {"print": print_it})
+    job = client.submit(sock, file, print_it)
     out.print(f"job {job['id']} {job['state']}: {job['name']}", highlight=False)
     while wait and job["state"] not in FINAL:
         time.sleep(0.5)
@@ -144,10 +144,29 @@ def jobs(socket: Path = _socket_option()) -> None:
     """List the daemon's jobs."""
     from .daemon import client, paths
 
-    table = Table("id", "state", "name", "reason")
+    table = Table("id", "state", "name", "progress", "reason")
     for job in client.call(socket or paths.socket_path(), "GET", "/jobs"):
-        table.add_row(str(job["id"]), job["state"], job["name"], job.get("reason") or "")
+        table.add_row(str(job["id"]), job["state"], job["name"], _progress_text(job.get("progress")),
+                      job.get("reason") or "")
     out.print(table)
+
+
+def _progress_text(progress: dict | None) -> str:
+    """``1200/5000 lines, ETA 3m20s`` for a running print, else nothing."""
+    if not progress:
+        return ""
+    text = f"{progress['lines_sent']}/{progress['lines_total']} lines"
+    eta = progress.get("eta_s")
+    return text + (f", ETA {int(eta // 60)}m{int(eta % 60):02d}s" if eta is not None else "")
+
+
+@app.command()
+def rm(job_id: int, socket: Path = _socket_option()) -> None:
+    """Remove a finished job and its files from the daemon."""
+    from .daemon import client, paths
+
+    client.call(socket or paths.socket_path(), "DELETE", f"/jobs/{job_id}")
+    out.print(f"job {job_id} removed", highlight=False)
 
 
 @app.command()

@@ -1,12 +1,14 @@
 """The arxeld daemon end to end: a real SQLite file, HTTP over a real Unix socket, a real
 pty to the mock printer, and kill -9."""
 
+import io
 import os
 import re
 import signal
 import stat
 import subprocess
 import sys
+import tarfile
 import time
 
 import pytest
@@ -16,7 +18,29 @@ from arxeld.errors import ArxelError
 
 from conftest import EXAMPLES, run_cli
 
-FINAL = ("done", "failed", "cancelled", "interrupted")
+from arxeld.facts import FINAL_STATES as FINAL
+
+
+def make_tar(members, symlinks=()):
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        for name, data in members.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+        for name, target in symlinks:
+            info = tarfile.TarInfo(name)
+            info.type, info.linkname = tarfile.SYMTYPE, target
+            tar.addfile(info)
+    return buf.getvalue()
+
+
+def poll(check, what, timeout=20.0):
+    """Wait until ``check()`` is true; fail naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < deadline, f"timed out waiting until {what}"
+        time.sleep(0.05)
 
 
 class Daemon:
@@ -53,6 +77,16 @@ class Daemon:
 
     def api(self, method, path, body=None):
         return client.call(self.sock, method, path, body)
+
+    def submit(self, file, print_it=True):
+        return client.submit(self.sock, file, print_it)
+
+    def api_upload(self, members):
+        """POST /jobs with a tar of ``members`` ({name: bytes}) built by hand, as a hostile client might."""
+        return self.api_raw_upload(make_tar(members))
+
+    def api_raw_upload(self, data):
+        return client.call(self.sock, "POST", "/jobs", upload=io.BytesIO(data))
 
     def wait(self, job_id, states=FINAL, timeout=60):
         deadline = time.monotonic() + timeout
@@ -130,26 +164,27 @@ def test_kill_9_while_printing_leaves_the_job_interrupted(tmp_path, daemon):
         d = daemon(printer=tty)
         gcode = tmp_path / "slow.gcode"
         gcode.write_text("".join(f"G1 X{i % 2 * 20} F1200\n" for i in range(2000)))  # 1 s a line
-        job = d.api("POST", "/jobs", client.upload_for(gcode))
+        job = d.submit(gcode)
         d.wait(job["id"], states=("printing",))
-        time.sleep(1.0)
+        poll(lambda: any(c.startswith("G1") for c in log.read_text().splitlines()), "a move ran")
         d.kill9()
         again = daemon(printer=tty)
         job = again.wait(job["id"], states=FINAL, timeout=10)
         assert job["state"] == "interrupted" and "not resumed" in job["reason"]
-        time.sleep(1.0)
-        assert again.api("GET", f"/jobs/{job['id']}")["state"] == "interrupted"  # and it stays so
-        ran = len(log.read_text().splitlines())
-        assert ran < 100
-        # A ready job does not start by itself after a restart: the bed may not be clear.
-        waiting = again.api("POST", "/jobs", client.upload_for(EXAMPLES / "gcode" / "bringup.gcode") | {"print": False})
-        time.sleep(0.5)
+        # A ready job does not start by itself after a restart: the bed may not be clear. A
+        # later job that prints shows that the scheduler went past both of them.
+        waiting = again.submit(EXAMPLES / "gcode" / "bringup.gcode", print_it=False)
+        marker = tmp_path / "marker.gcode"
+        marker.write_text("M117 marker\n")
+        assert again.wait(again.submit(marker)["id"])["state"] == "done"
         assert again.api("GET", f"/jobs/{waiting['id']}")["state"] == "ready"
+        assert again.api("GET", f"/jobs/{job['id']}")["state"] == "interrupted"  # and it stays so
+        assert len([c for c in log.read_text().splitlines() if c.startswith("G1")]) < 100
         assert again.api("POST", f"/jobs/{waiting['id']}/start", {})["autostart"] == 1
         assert again.wait(waiting["id"], states=("printing",) + FINAL)["state"] == "printing"
         assert again.api("POST", f"/jobs/{waiting['id']}/cancel", {})["state"] == "cancelled"
         # The daemon still works after the crash.
-        second = again.api("POST", "/jobs", client.upload_for(EXAMPLES / "ulna" / "job.yaml"))
+        second = again.submit(EXAMPLES / "ulna" / "job.yaml")
         assert again.wait(second["id"])["state"] == "done"
     finally:
         mock.terminate()
@@ -164,15 +199,13 @@ def test_cancel_a_print_stops_it_and_turns_the_heaters_off(tmp_path, daemon):
         d = daemon(printer=mock.stdout.readline().strip())
         gcode = tmp_path / "slow.gcode"
         gcode.write_text("".join(f"G1 X{i % 2 * 20} F1200\n" for i in range(500)))
-        job = d.api("POST", "/jobs", client.upload_for(gcode))
+        job = d.submit(gcode)
         d.wait(job["id"], states=("printing",))
         result = run_cli("cancel", job["id"], "--socket", d.sock)
         assert result.returncode == 0 and "cancelled" in result.stdout
         assert d.wait(job["id"])["state"] == "cancelled"
         # Heaters off queues behind the moves already in the firmware (~20 of them, 0.2 s each).
-        deadline = time.monotonic() + 20
-        while "M104 S0" not in log.read_text() and time.monotonic() < deadline:
-            time.sleep(0.1)
+        poll(lambda: "M140 S0" in log.read_text(), "the heaters were commanded off")
         executed = log.read_text().splitlines()
         assert {"M104 S0", "M140 S0"} <= set(executed)
         assert len([c for c in executed if c.startswith("G1")]) < 100
@@ -193,8 +226,9 @@ def test_bad_job_is_refused_with_one_line_before_upload(daemon, tmp_path):
 
 def test_daemon_rejects_unsafe_upload_names(daemon):
     d = daemon()
-    with pytest.raises(ArxelError, match="not a plain file name"):
-        d.api("POST", "/jobs", {"name": "x", "job": "mesh: ../../etc/passwd.stl\n", "files": {"../evil.stl": ""}})
+    with pytest.raises(ArxelError, match="not a plain, unique file name"):
+        d.api_upload({"submit.json": b'{"name": "x"}', "job.yaml": b"mesh: ../../etc/passwd.stl\n", "../evil.stl": b""})
+    assert d.api("GET", "/jobs") == []
 
 
 def test_no_daemon_is_a_clear_error(tmp_path):
@@ -246,7 +280,7 @@ def test_unreachable_printer_fails_the_job_not_the_daemon(daemon, tmp_path):
     d = daemon(printer="/dev/ttyNOPE7")
     gcode = tmp_path / "a.gcode"
     gcode.write_text("G28\n")
-    job = d.api("POST", "/jobs", client.upload_for(gcode))
+    job = d.submit(gcode)
     job = d.wait(job["id"])
     assert job["state"] == "failed" and "cannot open /dev/ttyNOPE7" in job["reason"]
     assert d.api("GET", "/status")["printer"] == "/dev/ttyNOPE7"
@@ -256,11 +290,12 @@ def test_ready_jobs_do_not_start_after_a_restart(daemon, tmp_path):
     d = daemon()  # no printer yet: the job waits, ready and meant to print
     gcode = tmp_path / "a.gcode"
     gcode.write_text("G28\n")
-    job = d.api("POST", "/jobs", client.upload_for(gcode))
+    job = d.submit(gcode)
     assert d.api("GET", f"/jobs/{job['id']}")["autostart"] == 1
     d.stop()
     again = daemon(printer="/dev/ttyNOPE8")
-    time.sleep(0.5)
+    later = again.submit(gcode)  # meant to print: it fails on this printer, after the scheduler passed the first
+    assert again.wait(later["id"])["state"] == "failed"
     assert again.api("GET", f"/jobs/{job['id']}")["state"] == "ready"
     result = run_cli("start", job["id"], "--socket", again.sock)
     assert result.returncode == 0, result.stderr
@@ -269,11 +304,14 @@ def test_ready_jobs_do_not_start_after_a_restart(daemon, tmp_path):
 
 def test_malformed_uploads_are_400_not_crashes(daemon):
     d = daemon()
-    with pytest.raises(ArxelError, match="malformed request"):
-        d.api("POST", "/jobs", {"name": "x", "job": "mesh: f0-a.stl\n", "files": {"f0-a.stl": "%%%not base64"}})
-    with pytest.raises(ArxelError, match="neither 'job' nor 'gcode'"):
-        d.api("POST", "/jobs", {"name": "x"})
+    with pytest.raises(ArxelError, match="not a tar archive"):
+        d.api_raw_upload(b"%%%not a tar" * 100)
+    with pytest.raises(ArxelError, match="either job.yaml"):
+        d.api_upload({"submit.json": b'{"name": "x"}'})
+    with pytest.raises(ArxelError, match="no submit.json"):
+        d.api_upload({"print.gcode": b"G28\n"})
     with pytest.raises(ArxelError, match="no job 42"):
         d.api("POST", "/jobs/42/cancel", {})
     assert d.api("GET", "/status")["printer"] is None  # still serving
     assert d.api("GET", "/jobs") == []  # and no half-made job was left behind
+    assert list((d.state / "jobs").iterdir()) == [] and list((d.state / "spool").iterdir()) == []

@@ -1,49 +1,92 @@
-"""The client side of the daemon's API: JSON over HTTP on a Unix socket."""
+"""The client side of the daemon's API: JSON over HTTP on a Unix socket.
+
+A job goes up as one uncompressed tar: ``submit.json`` (name, print), the job file and every
+file it names, renamed, or ``print.gcode``. The tar is built in a temporary file and streamed,
+so neither side holds a large mesh or G-code file in memory.
+"""
 
 from __future__ import annotations
 
-import base64
 import http.client
+import io
 import json
 import re
 import socket
+import tarfile
+import tempfile
+import time
 from pathlib import Path
+from typing import IO, Any
 
 import yaml
 
 from ..errors import ArxelError
+from ..facts import PRINT_GCODE
 from ..job import load_job
 from ..profile import builtin_names
+
+GCODE_SUFFIXES = (".gcode", ".gco", ".g")
 
 
 class _UnixConnection(http.client.HTTPConnection):
     def __init__(self, path: Path, timeout: float = 30.0):
-        super().__init__("localhost", timeout=timeout)
+        super().__init__("localhost", timeout=timeout, blocksize=256 * 1024)
         self._path = str(path)
 
     def connect(self) -> None:
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.sock.settimeout(self.timeout)
-        self.sock.connect(self._path)
+        """Connect, waiting while the daemon's listen queue is full (EAGAIN) instead of failing."""
+        deadline = time.monotonic() + self.timeout
+        pause = 0.01
+        while True:
+            self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            self.sock.settimeout(self.timeout)
+            try:
+                self.sock.connect(self._path)
+                return
+            except BlockingIOError:  # the backlog is full: the daemon is busy, not gone
+                self.sock.close()
+                if time.monotonic() + pause > deadline:
+                    raise TimeoutError("the daemon's connection queue stayed full") from None
+                time.sleep(pause)
+                pause = min(pause * 2, 0.25)
 
 
-def call(sock: Path, method: str, path: str, body: dict | None = None):
-    """One API call; a daemon that is not running is a clear error."""
-    conn = _UnixConnection(sock)
+def call(sock: Path, method: str, path: str, body: dict | None = None, upload: IO[bytes] | None = None,
+         timeout: float = 30.0) -> Any:
+    """One API call; a daemon that is not running, or refuses, is a clear ArxelError."""
+    conn = _UnixConnection(sock, timeout)
+    headers: dict[str, str] = {}
+    data: Any = None
+    if upload is not None:
+        upload.seek(0, io.SEEK_END)
+        headers = {"Content-Type": "application/x-tar", "Content-Length": str(upload.tell())}
+        upload.seek(0)
+        data = upload
+    elif body is not None:
+        data = json.dumps(body).encode()
+        headers = {"Content-Type": "application/json"}
     try:
-        data = json.dumps(body).encode() if body is not None else None
-        conn.request(method, path, body=data, headers={"Content-Type": "application/json"} if data else {})
+        try:
+            conn.request(method, path, body=data, headers=headers)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the daemon refused early (a body too large): its answer is still there to read
         resp = conn.getresponse()
-        payload = json.loads(resp.read() or b"null")
+        raw = resp.read()
     except (FileNotFoundError, ConnectionRefusedError) as exc:
         raise ArxelError(sock, None, f"no arxeld listening ({exc.strerror})",
                          "start it (systemctl start arxeld, or run arxeld) or pass --socket") from None
     except PermissionError:
         raise ArxelError(sock, None, "permission denied", "add yourself to the daemon's group (arxeld)") from None
-    except (http.client.HTTPException, ConnectionError, TimeoutError) as exc:
-        raise ArxelError(sock, None, f"the daemon did not answer properly ({exc})", "see its log: journalctl -u arxeld") from None
+    except (http.client.HTTPException, ConnectionError, TimeoutError, OSError) as exc:
+        raise ArxelError(sock, None, f"the daemon did not answer properly ({exc})",
+                         "see its log: journalctl -u arxeld") from None
     finally:
         conn.close()
+    try:
+        payload = json.loads(raw or b"null")
+    except ValueError:
+        raise ArxelError(sock, None, f"the daemon's answer is not JSON (HTTP {resp.status})",
+                         "see its log: journalctl -u arxeld") from None
     if resp.status >= 400:
         message = payload.get("error", f"HTTP {resp.status}") if isinstance(payload, dict) else str(payload)
         raise ArxelError(None, None, message, "see `arxelctl jobs`" if resp.status == 404 else None)
@@ -54,30 +97,57 @@ def _upload_name(i: int, path: Path) -> str:
     return f"f{i}-" + re.sub(r"[^A-Za-z0-9._-]", "_", path.name)[:100]
 
 
-def upload_for(file: Path) -> dict:
-    """The request body for ``file``: a G-code file as is, or a job with every file it names.
+def _add(tar: tarfile.TarFile, name: str, data: bytes | None = None, path: Path | None = None) -> None:
+    """A plain member owned by nobody in particular: the client's user names stay home."""
+    info = tarfile.TarInfo(name)
+    info.mode = 0o644
+    info.mtime = int(time.time())
+    if path is not None:
+        info.size = path.stat().st_size
+        with path.open("rb") as f:
+            tar.addfile(info, f)
+    else:
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+
+
+def bundle(file: Path, print_it: bool = True) -> IO[bytes]:
+    """The upload for ``file``: a G-code file as is, or a job with every file it names.
 
     Paths in the job are rewritten to the names of the uploaded copies, so that the daemon
     never sees, let alone opens, a path on the client.
     """
-    if file.suffix.lower() in (".gcode", ".gco", ".g"):
-        if not file.is_file():
-            raise ArxelError(file, None, "file not found", "check the path of the G-code file")
-        return {"name": file.name, "gcode": file.read_text(encoding="ascii", errors="replace")}
-    loaded = load_job(file)  # every problem is reported here, before anything is sent
-    data = yaml.safe_load(file.read_text(encoding="utf-8"))
-    files: dict[str, str] = {}
+    out = tempfile.TemporaryFile()
+    with tarfile.open(fileobj=out, mode="w", format=tarfile.PAX_FORMAT) as tar:
+        if file.suffix.lower() in GCODE_SUFFIXES:
+            if not file.is_file():
+                raise ArxelError(file, None, "file not found", "check the path of the G-code file")
+            _add(tar, "submit.json", json.dumps({"name": file.name, "print": print_it}).encode())
+            _add(tar, PRINT_GCODE, path=file)
+            return out
+        loaded = load_job(file)  # every problem is reported here, before anything is sent
+        data = yaml.safe_load(file.read_text(encoding="utf-8"))
+        names: list[str] = []
 
-    def attach(relative: str) -> str:
-        path = loaded.resolve(relative)
-        name = _upload_name(len(files), path)
-        files[name] = base64.b64encode(path.read_bytes()).decode()
-        return name
+        def attach(relative: str) -> str:
+            path = loaded.resolve(relative)
+            names.append(_upload_name(len(names), path))
+            _add(tar, names[-1], path=path)
+            return names[-1]
 
-    data["mesh"] = attach(data["mesh"])
-    for region in data.get("regions") or []:
-        if isinstance(region.get("mesh"), dict):
-            region["mesh"]["path"] = attach(region["mesh"]["path"])
-    if data.get("profile") and data["profile"] not in builtin_names():
-        data["profile"] = attach(data["profile"])
-    return {"name": f"{file.resolve().parent.name}/{file.name}", "job": yaml.safe_dump(data, sort_keys=False), "files": files}
+        _add(tar, "submit.json", json.dumps({"name": f"{file.resolve().parent.name}/{file.name}",
+                                             "print": print_it}).encode())
+        data["mesh"] = attach(data["mesh"])
+        for region in data.get("regions") or []:
+            if isinstance(region.get("mesh"), dict):
+                region["mesh"]["path"] = attach(region["mesh"]["path"])
+        if data.get("profile") and data["profile"] not in builtin_names():
+            data["profile"] = attach(data["profile"])
+        _add(tar, "job.yaml", yaml.safe_dump(data, sort_keys=False).encode())
+    return out
+
+
+def submit(sock: Path, file: Path, print_it: bool = True) -> dict:
+    """Upload ``file`` (a job or G-code) as a new job; return the job."""
+    with bundle(file, print_it) as upload:
+        return call(sock, "POST", "/jobs", upload=upload)

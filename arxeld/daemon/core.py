@@ -1,220 +1,495 @@
 """``arxeld``: the host daemon next to the printer.
 
 It keeps jobs in SQLite (``store.py``), serves a local JSON API over HTTP on a Unix socket
-in the runtime directory, plans jobs in a worker process at lower priority so that the
-serial loop never stalls, and prints G-code through the serial link. Clients upload the
-job and every file it names; the daemon never opens a client-side path.
+in the runtime directory (``api.py``), plans jobs in a worker process at lower priority so
+that the serial loop never stalls, and prints G-code through the serial link. Clients upload
+the job and every file it names; the daemon opens only files inside a job's upload.
 """
 
 from __future__ import annotations
 
-import base64
+import ctypes
+import fcntl
 import json
 import multiprocessing
 import os
 import re
+import shutil
 import signal
+import sys
+import tarfile
+import tempfile
 import threading
+import time
+import traceback
 from pathlib import Path
 
 import typer
 
 from ..errors import ArxelError
-from ..gcode.lines import commands
+from ..facts import ERROR_TXT, FINAL_STATES, PRINT_GCODE, REPORT_JSON
 from ..gcode.protocol import LinkSettings
-from ..job import load_job
+from ..job import PlanLimits, load_job
 from ..profile import load_profile
 from ..serial_link import SerialLink, open_port
-from . import paths
-from .api import ApiServer, ApiHandler
+from . import gcodefile, paths
+from .api import ApiServer, HttpError, Request, Route, ServerLimits, unix_listener
 from .sdnotify import Notifier
 from .store import JobStore
 
-_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,120}$")
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,120}$", re.ASCII)
+SUBMIT_JSON = "submit.json"  # an upload's own facts: {"name": str, "print": bool}
+JOB_YAML = "job.yaml"
+MAX_MEMBERS = 64
+STALL_S = 30.0  # a print loop silent this long stops the watchdog pings: systemd restarts us
 
 
-def _plan_worker(job_file: str, out_dir: str) -> None:
-    """Child process: plan at low priority; a one-line error goes to error.txt."""
+def _public(text: str, *folders: Path) -> str:
+    """``text`` without the daemon's own paths: clients see names inside their upload only."""
+    for folder in folders:
+        text = text.replace(f"{folder}/", "").replace(str(folder), "the upload")
+    return text
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Make the planner die with the daemon, even after ``kill -9``.
+
+    An orphaned planner would keep writing into a job's folder while the restarted daemon
+    plans the same job again. PR_SET_PDEATHSIG covers Linux; the thread covers the rest,
+    and the first check covers a daemon that died before prctl took effect.
+    """
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, max_leaves: int) -> None:
+    """Child process: plan at low priority into a fresh folder; a one-line error goes to error.txt."""
+    _die_with_parent(parent_pid)
+    os.nice(10)
     from ..pipeline import run
     from ..pluginmanager import make_plugin_manager
 
-    os.nice(10)
+    upload, out = Path(job_file).parent, Path(out_dir)
     try:
-        run(load_job(job_file), make_plugin_manager(), Path(out_dir))
+        job = load_job(job_file, limits=PlanLimits(max_cells, max_leaves), confine_to=upload)
+        run(job, make_plugin_manager(), out)
     except ArxelError as exc:
-        Path(out_dir, "error.txt").write_text(str(exc) + "\n")
+        (out / ERROR_TXT).write_text(_public(str(exc), upload, out) + "\n")
         raise SystemExit(2) from None
 
 
 class Daemon:
-    def __init__(self, state_dir: Path, runtime_dir: Path, printer: str | None, profile: str):
+    def __init__(self, state_dir: Path, runtime_dir: Path, printer: str | None, profile: str,
+                 limits: PlanLimits = PlanLimits(), server_limits: ServerLimits = ServerLimits()):
+        os.umask(0o027)  # files 0640, folders 0750, under systemd or not
+        state_dir.mkdir(parents=True, exist_ok=True)
+        os.chmod(state_dir, 0o750)
+        self._lock_file = self._take_lock(state_dir)  # before anything else is touched
         self.state_dir = state_dir
         self.jobs_dir = state_dir / "jobs"
-        self.jobs_dir.mkdir(parents=True, exist_ok=True)
-        runtime_dir.mkdir(parents=True, exist_ok=True)
-        os.chmod(runtime_dir, 0o750)  # access to the API is by group membership
+        self.spool_dir = state_dir / "spool"
+        self.jobs_dir.mkdir(exist_ok=True)
+        shutil.rmtree(self.spool_dir, ignore_errors=True)  # uploads cut short by a crash
+        self.spool_dir.mkdir(mode=0o700)
+        if not runtime_dir.exists():  # an existing one is the operator's: its mode stays theirs
+            runtime_dir.mkdir(mode=0o750, parents=True)
         self.socket = runtime_dir / "arxeld.sock"
         self.store = JobStore(state_dir / "arxeld.sqlite3")
         self.printer = printer
         self.profile = load_profile(profile, base_dir=Path.cwd(), key="--profile")
+        self.limits = limits
+        self.server_limits = server_limits
         self.notify = Notifier()
+        self._plugins = self._registered_plugins()
         self._stop = threading.Event()
-        self._planning: tuple[int, multiprocessing.Process] | None = None
-        self._printing: tuple[int, SerialLink] | None = None
+        self._planning: tuple[int, multiprocessing.Process, Path] | None = None
+        self._printing: tuple[int, SerialLink, threading.Thread] | None = None
+        self._progress: dict = {}
+        self._heartbeat = time.monotonic()
         self._lock = threading.Lock()
+
+    @staticmethod
+    def _take_lock(state_dir: Path):
+        """One daemon per state directory: a second one must not touch the first's socket or jobs."""
+        f = open(state_dir / "arxeld.lock", "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            pid = f.read().strip() or "?"
+            f.close()
+            raise ArxelError(state_dir, None, f"another arxeld (pid {pid}) is already running on this state directory",
+                             "stop it first, or give this one its own --state-dir and --runtime-dir") from None
+        f.truncate(0)
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        return f
+
+    @staticmethod
+    def _registered_plugins() -> set[str]:
+        from ..pluginmanager import make_plugin_manager
+
+        return {name for name, plugin in make_plugin_manager().list_name_plugin() if plugin is not None}
 
     # -- jobs ------------------------------------------------------------------------------
 
     def job_dir(self, job_id: int) -> Path:
         return self.jobs_dir / str(job_id)
 
-    def submit(self, body: dict) -> dict:
-        """Store an upload as a new queued job; raise ArxelError for anything malformed."""
-        name = str(body.get("name") or "job")
-        autostart = bool(body.get("print", True))
-        if "gcode" in body:
-            job_id = self.store.create(name, "gcode", autostart)
-            d = self.job_dir(job_id)
-            d.mkdir(parents=True)
-            (d / "print.gcode").write_text(str(body["gcode"]), encoding="ascii", errors="replace")
-            self.store.set_state(job_id, "ready")
-            return self.store.get(job_id)
-        if "job" not in body:
-            raise ArxelError(name, None, "upload has neither 'job' nor 'gcode'", "use arxelctl submit")
-        files = {}
-        for fname, data in (body.get("files") or {}).items():
-            if not _SAFE_NAME.match(fname):
-                raise ArxelError(name, f"files.{fname}", "not a plain file name", "use arxelctl submit, which renames uploads")
-            files[fname] = base64.b64decode(data, validate=True)  # before any job exists
-        job_id = self.store.create(name, "plan", autostart)
-        inp = self.job_dir(job_id) / "input"
-        inp.mkdir(parents=True)
-        for fname, data in files.items():
-            (inp / fname).write_bytes(data)
-        (inp / "job.yaml").write_text(str(body["job"]), encoding="utf-8")
+    def gcode_path(self, job: dict) -> Path:
+        d = self.job_dir(job["id"])
+        return d / "out" / PRINT_GCODE if job["kind"] == "plan" else d / PRINT_GCODE
+
+    def submit(self, upload: Path) -> dict:
+        """Store an uploaded tar as a new job; anything malformed is refused and leaves nothing."""
+        staging = Path(tempfile.mkdtemp(dir=self.spool_dir, prefix="job-"))
         try:
-            load_job(inp / "job.yaml")
+            meta, names = self._unpack(upload, staging)
+            name, autostart = meta["name"], meta["print"]
+            if (JOB_YAML in names) == (PRINT_GCODE in names):
+                raise HttpError(400, f"an upload holds either {JOB_YAML} (and the files it names) or {PRINT_GCODE}")
+            if PRINT_GCODE in names:
+                if names != {PRINT_GCODE}:
+                    raise HttpError(400, f"a G-code upload holds only {PRINT_GCODE}")
+                gcodefile.check(staging / PRINT_GCODE, self.profile.firmware.max_cmd_size, name)
+                kind, state = "gcode", "ready"
+            else:
+                self._check_job(staging, name)
+                kind, state = "plan", "queued"
+
+            def place(job_id: int) -> None:
+                d = self.job_dir(job_id)
+                if d.exists():  # left by a job whose row was rolled back or lost
+                    shutil.rmtree(d)
+                d.mkdir()
+                if kind == "gcode":
+                    (staging / PRINT_GCODE).rename(d / PRINT_GCODE)
+                else:
+                    staging.rename(d / "input")
+
+            job_id = self.store.create(name, kind, autostart, state=state, prepare=place)
         except ArxelError as exc:
-            self.store.set_state(job_id, "failed", str(exc).replace(str(inp) + "/", ""))
-            raise ArxelError(name, exc.key, exc.problem, exc.fix) from None
+            raise HttpError(400, _public(str(exc), staging, self.state_dir)) from None
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
         return self.store.get(job_id)
+
+    def _unpack(self, upload: Path, staging: Path) -> tuple[dict, set[str]]:
+        """Extract plain files from the uploaded tar into ``staging``; return submit.json and the names."""
+        names: set[str] = set()
+        try:
+            with upload.open("rb") as f, tarfile.open(fileobj=f, mode="r|") as tar:
+                for member in tar:
+                    if len(names) >= MAX_MEMBERS:
+                        raise HttpError(400, f"an upload holds at most {MAX_MEMBERS} files")
+                    if not member.isfile() or member.type not in (tarfile.REGTYPE, tarfile.AREGTYPE):
+                        raise HttpError(400, f"upload member {member.name!r} is not a plain file")
+                    if not _SAFE_NAME.match(member.name) or member.name in names:
+                        raise HttpError(400, f"upload member {member.name!r} is not a plain, unique file name "
+                                        "(arxelctl submit renames the files it uploads)")
+                    names.add(member.name)
+                    src = tar.extractfile(member)
+                    fd = os.open(staging / member.name, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o640)
+                    with os.fdopen(fd, "wb") as dst:
+                        shutil.copyfileobj(src, dst, 1024 * 1024)
+        except (tarfile.TarError, EOFError) as exc:
+            raise HttpError(400, f"the upload is not a tar archive ({exc})") from None
+        if SUBMIT_JSON not in names:
+            raise HttpError(400, f"the upload has no {SUBMIT_JSON}")
+        names.discard(SUBMIT_JSON)
+        meta_file = staging / SUBMIT_JSON
+        if meta_file.stat().st_size > 64 * 1024:
+            raise HttpError(400, f"{SUBMIT_JSON} is larger than 64 KiB")
+        try:
+            meta = json.loads(meta_file.read_bytes().decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise HttpError(400, f"{SUBMIT_JSON} is not UTF-8 JSON: {exc}") from None
+        meta_file.unlink()
+        if not isinstance(meta, dict) or set(meta) - {"name", "print"}:
+            raise HttpError(400, f'{SUBMIT_JSON} must be an object with only "name" and "print"')
+        if not isinstance(meta.get("print", True), bool):
+            raise HttpError(400, f'{SUBMIT_JSON}: "print" must be true or false, not {meta["print"]!r}')
+        name = meta.get("name", "job")
+        if not isinstance(name, str) or not name.isprintable() or not 0 < len(name) <= 200:
+            raise HttpError(400, f'{SUBMIT_JSON}: "name" must be printable text of 1 to 200 characters')
+        return {"name": name, "print": meta.get("print", True)}, names
+
+    def _check_job(self, staging: Path, name: str) -> None:
+        """Validate an uploaded job as the planner will load it; ``stages:`` names registered plugins only."""
+        loaded = load_job(staging / JOB_YAML, limits=self.limits, confine_to=staging)
+        for stage, plugin in loaded.job.stages.model_dump().items():
+            if plugin is not None and plugin not in self._plugins:
+                raise ArxelError(name, f"stages.{stage}", f"'{plugin}' is not a plugin installed on the daemon's host; "
+                                 "the daemon never imports modules named by a job",
+                                 "install it as an entry point of group 'arxeld' there, or name one of: "
+                                 + ", ".join(sorted(self._plugins)))
 
     def start(self, job_id: int) -> dict:
         """Print a ready job as soon as the printer is free."""
-        job = self.store.get(job_id)
-        if job is None:
-            raise KeyError(job_id)
+        job = self._get(job_id)
         if job["state"] not in ("queued", "planning", "ready"):
-            raise ArxelError(f"job {job_id}", "state", f"is {job['state']}; only a queued, planning or ready job "
-                             "can be started", "submit it again")
+            raise HttpError(409, f"job {job_id} is {job['state']}; only a queued, planning or ready job can be started")
         if not self.printer:
-            raise ArxelError(f"job {job_id}", "--printer", "this daemon has no printer", "start arxeld with --printer")
+            raise HttpError(409, "this daemon has no printer (start arxeld with --printer)")
         self.store.set_autostart(job_id, True)
         return self.store.get(job_id)
 
     def cancel(self, job_id: int) -> dict:
-        job = self.store.get(job_id)
-        if job is None:
-            raise KeyError(job_id)
+        self._get(job_id)
         with self._lock:
             if self._printing and self._printing[0] == job_id:
                 self._printing[1].cancel("cancelled through the API")
             elif self._planning and self._planning[0] == job_id:
                 self._planning[1].terminate()
-        self.store.set_state(job_id, "cancelled", "cancelled through the API", only_from=("queued", "planning", "ready", "printing"))
+        self.store.set_state(job_id, "cancelled", "cancelled through the API",
+                             only_from=("queued", "planning", "ready", "printing"))
         return self.store.get(job_id)
+
+    def delete(self, job_id: int) -> dict:
+        """Remove a finished job and every file of it."""
+        job = self._get(job_id)
+        if job["state"] not in FINAL_STATES:
+            raise HttpError(409, f"job {job_id} is {job['state']}; cancel it first, then remove it")
+        trash = self.spool_dir / f"deleted-{job_id}"
+        with self._lock:
+            if not self.store.delete(job_id, only_from=FINAL_STATES):
+                raise HttpError(409, f"job {job_id} changed state; try again")
+            if self.job_dir(job_id).exists():
+                self.job_dir(job_id).rename(trash)
+        shutil.rmtree(trash, ignore_errors=True)
+        return {"deleted": job_id}
+
+    def _get(self, job_id: int) -> dict:
+        job = self.store.get(job_id)
+        if job is None:
+            raise HttpError(404, f"no job {job_id}")
+        return job
 
     def describe(self, job: dict) -> dict:
         d = self.job_dir(job["id"])
         out = dict(job, artifacts=sorted(p.name for p in (d / "out").iterdir()) if (d / "out").is_dir() else [])
-        report = d / "out" / "report.json"
+        report = d / "out" / REPORT_JSON
         if report.is_file():
             out["report"] = json.loads(report.read_text())
+        if self._progress.get("job") == job["id"]:
+            out["progress"] = self.progress()
         return out
+
+    def progress(self) -> dict:
+        """The running print: lines sent of the total, elapsed time and an ETA."""
+        p = dict(self._progress)
+        if not p:
+            return {}
+        elapsed = time.monotonic() - p.pop("t0")
+        sent, total, estimate = p["lines_sent"], p["lines_total"], p.pop("estimate_s")
+        left = 1 - sent / total if total else 0.0
+        eta = estimate * left if estimate else (elapsed / sent * (total - sent) if sent else None)
+        return dict(p, elapsed_s=round(elapsed, 1), eta_s=round(eta, 1) if eta is not None else None)
+
+    def list_jobs(self) -> list[dict]:
+        jobs = self.store.list()
+        for job in jobs:
+            if self._progress.get("job") == job["id"]:
+                job["progress"] = self.progress()
+        return jobs
+
+    def status(self) -> dict:
+        with self._lock:
+            printing, planning = self._printing, self._planning
+        link = None
+        if printing is not None:
+            proto = printing[1].protocol
+            link = {"state": proto.state, "capabilities": dict(proto.capabilities),
+                    "temperatures": dict(proto.temperatures)}
+        return {"printer": self.printer, "profile": self.profile.name, "link": link,
+                "printing": printing[0] if printing else None, "planning": planning[0] if planning else None,
+                "progress": self.progress() if printing else None}
+
+    def routes(self) -> list[Route]:
+        """The API: every endpoint the daemon serves (``GET /openapi.json`` would describe these)."""
+        def body_then(fn):
+            def handler(req: Request, params: dict) -> tuple[int, dict]:
+                req.json()  # these take no fields, but a malformed body is still refused
+                return 200, fn(params["id"])
+            return handler
+
+        return [
+            Route("GET", "/jobs", lambda req, p: (200, self.list_jobs()), "list jobs"),
+            Route("POST", "/jobs", lambda req, p: (201, self.submit(req.body_file)), "submit a job (a tar upload)",
+                  upload=True),
+            Route("GET", "/jobs/{id}", lambda req, p: (200, self.describe(self._get(p["id"]))), "one job"),
+            Route("DELETE", "/jobs/{id}", lambda req, p: (200, self.delete(p["id"])), "remove a finished job"),
+            Route("POST", "/jobs/{id}/start", body_then(self.start), "print a job"),
+            Route("POST", "/jobs/{id}/cancel", body_then(self.cancel), "cancel a job"),
+            Route("GET", "/status", lambda req, p: (200, self.status()), "the daemon and its printer"),
+        ]
 
     # -- the scheduler -----------------------------------------------------------------------
 
     def _schedule(self) -> None:
         with self._lock:
             if self._planning is not None:
-                job_id, proc = self._planning
+                job_id, proc, attempt = self._planning
                 if proc.exitcode is not None:
                     self._planning = None
-                    self._planned(job_id, proc.exitcode)
-            if self._planning is None:
+                    self._planned(job_id, proc.exitcode, attempt)
+            if self._planning is None and not self._stop.is_set():
                 job = self.store.next_in("queued", kind="plan")
                 if job is not None and self.store.set_state(job["id"], "planning", only_from=("queued",)):
-                    d = self.job_dir(job["id"])
-                    ctx = multiprocessing.get_context("spawn")
-                    proc = ctx.Process(target=_plan_worker, args=(str(d / "input" / "job.yaml"), str(d / "out")),
-                                       daemon=True)
-                    proc.start()
-                    self._planning = (job["id"], proc)
-            if self._printing is None and self.printer:
+                    self._start_plan(job["id"])
+            if self._printing is None and self.printer and not self._stop.is_set():
                 job = self.store.next_in("ready", autostart_only=True)
                 if job is not None and self.store.set_state(job["id"], "printing", only_from=("ready",)):
-                    try:
-                        port = open_port(self.printer, self.profile.firmware.baud)
-                    except ArxelError as exc:
-                        self.store.set_state(job["id"], "failed", str(exc), only_from=("printing",))
-                        return
-                    link = SerialLink(port, LinkSettings(rx_buffer_bytes=self.profile.firmware.rx_buffer_bytes))
-                    self._printing = (job["id"], link)
-                    threading.Thread(target=self._print, args=(job["id"], link), daemon=True).start()
+                    self._start_print(job)
 
-    def _planned(self, job_id: int, exitcode: int) -> None:
-        out = self.job_dir(job_id) / "out"
-        if exitcode != 0:
-            err = out / "error.txt"
-            reason = err.read_text().strip() if err.is_file() else f"the planner exited with code {exitcode}"
-            self.store.set_state(job_id, "failed", reason, only_from=("planning",))
-        elif (out / "print.gcode").is_file():
-            (out / "print.gcode").replace(self.job_dir(job_id) / "print.gcode")
-            self.store.set_state(job_id, "ready", only_from=("planning",))
-        else:
-            self.store.set_state(job_id, "done", "planned; no toolpath plugin produced G-code, so there is "
-                                 "nothing to print", only_from=("planning",))
+    def _start_plan(self, job_id: int) -> None:
+        """Plan into a fresh folder; it replaces ``out/`` only once the plan is complete."""
+        d = self.job_dir(job_id)
+        for stale in d.glob("plan-*"):  # attempts of a daemon that died (their planners died with it)
+            shutil.rmtree(stale, ignore_errors=True)
+        attempt = Path(tempfile.mkdtemp(dir=d, prefix="plan-"))
+        proc = multiprocessing.get_context("spawn").Process(
+            target=_plan_worker, daemon=True,
+            args=(str(d / "input" / JOB_YAML), str(attempt), os.getpid(), self.limits.max_cells, self.limits.max_leaves))
+        proc.start()
+        self._planning = (job_id, proc, attempt)
 
-    def _print(self, job_id: int, link: SerialLink) -> None:
-        lines = commands((self.job_dir(job_id) / "print.gcode").read_text(encoding="ascii", errors="replace"))
-        self.notify.send(STATUS=f"printing job {job_id}")
-        result = link.run_job(lines, on_progress=lambda stats: self.notify.watchdog())
-        link.port.close()
-        if result.finished:
-            self.store.set_state(job_id, "done", only_from=("printing",))
-        elif not link.cancelled:
-            self.store.set_state(job_id, "failed", result.reason, only_from=("printing",))
-        with self._lock:
-            self._printing = None
-        self.notify.send(STATUS="idle")
+    def _planned(self, job_id: int, exitcode: int, attempt: Path) -> None:
+        d = self.job_dir(job_id)
+        try:
+            if exitcode != 0:
+                err = attempt / ERROR_TXT
+                reason = err.read_text().strip() if err.is_file() else f"the planner exited with code {exitcode}"
+                self.store.set_state(job_id, "failed", reason, only_from=("planning",))
+                return
+            if (attempt / PRINT_GCODE).is_file():
+                gcodefile.check(attempt / PRINT_GCODE, self.profile.firmware.max_cmd_size, PRINT_GCODE)
+            out, old = d / "out", d / "out.old"
+            if out.exists():
+                out.rename(old)
+            attempt.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+            if (out / PRINT_GCODE).is_file():
+                self.store.set_state(job_id, "ready", only_from=("planning",))
+            else:
+                self.store.set_state(job_id, "done", "planned; no toolpath plugin produced G-code, so there is "
+                                     "nothing to print", only_from=("planning",))
+        except ArxelError as exc:
+            self.store.set_state(job_id, "failed", str(exc), only_from=("planning",))
+        finally:
+            shutil.rmtree(attempt, ignore_errors=True)
+
+    def _start_print(self, job: dict) -> None:
+        try:
+            port = open_port(self.printer, self.profile.firmware.baud)
+        except ArxelError as exc:
+            self.store.set_state(job["id"], "failed", str(exc), only_from=("printing",))
+            return
+        link = SerialLink(port, LinkSettings(rx_buffer_bytes=self.profile.firmware.rx_buffer_bytes))
+        thread = threading.Thread(target=self._print, args=(job, link), name=f"print-{job['id']}", daemon=True)
+        self._printing = (job["id"], link, thread)
+        thread.start()
+
+    def _print(self, job: dict, link: SerialLink) -> None:
+        """The print thread: whatever happens, the printer is freed and the job ends."""
+        job_id = job["id"]
+        try:
+            gcode = self.gcode_path(job)
+            report = self.job_dir(job_id) / "out" / REPORT_JSON
+            estimate = json.loads(report.read_text()).get("estimate", {}).get("print_s") if report.is_file() else None
+            self._progress = {"job": job_id, "lines_sent": 0, "lines_total": sum(1 for _ in gcodefile.file_commands(gcode)),
+                              "t0": time.monotonic(), "estimate_s": estimate}
+            self.notify.send(STATUS=f"printing job {job_id}")
+
+            def on_progress(stats) -> None:
+                self._heartbeat = time.monotonic()
+                self._progress["lines_sent"] = stats.job_lines_sent
+
+            result = link.run_job(gcodefile.file_commands(gcode), on_progress=on_progress)
+            if result.finished:
+                self.store.set_state(job_id, "done", only_from=("printing",))
+            elif self._stop.is_set():
+                self.store.set_state(job_id, "interrupted", "the daemon was stopped during the print; no further "
+                                     "lines were sent and the heaters were commanded off", only_from=("printing",))
+            elif not link.cancelled:
+                self.store.set_state(job_id, "failed", result.reason, only_from=("printing",))
+        except Exception as exc:  # a bug must not leave the printer taken and the job 'printing'
+            traceback.print_exc(file=sys.stderr)
+            self.store.set_state(job_id, "failed", f"internal error while printing: {exc}", only_from=("printing",))
+        finally:
+            try:
+                link.port.close()
+            except Exception:
+                pass
+            self.store.set_state(job_id, "failed", "the print ended without a result", only_from=("printing",))
+            with self._lock:
+                self._printing = None
+                self._progress = {}
+            self.notify.send(STATUS="idle")
+
+    def _healthy(self) -> bool:
+        """The watchdog is pinged only while the print loop (if one runs) still turns."""
+        return self._printing is None or time.monotonic() - self._heartbeat < STALL_S
 
     # -- the API --------------------------------------------------------------------------
 
     def serve(self) -> None:
         interrupted = self.store.recover()
-        if self.socket.exists():
-            self.socket.unlink()
-        server = ApiServer(str(self.socket), ApiHandler)
-        server.daemon_ref = self
-        os.chmod(self.socket, 0o660)
-        threading.Thread(target=server.serve_forever, name="api", daemon=True).start()
+        self.socket.unlink(missing_ok=True)  # ours: the state lock says no other daemon runs here
+        listener = unix_listener(self.socket, self.server_limits.backlog)
+        server = ApiServer(listener, self.routes(), self.spool_dir, self.server_limits)
+        api = threading.Thread(target=server.serve_forever, name="api", daemon=True)
+        api.start()
+        self._heartbeat = time.monotonic()
         self.notify.send(READY="1", STATUS=f"listening on {self.socket}"
                          + (f"; {len(interrupted)} print(s) marked interrupted" if interrupted else ""))
         try:
             while not self._stop.is_set():
                 self._schedule()
-                self.notify.watchdog()
+                if self._healthy():
+                    self.notify.watchdog()
                 self._stop.wait(0.1)
         finally:
+            self.notify.send(STOPPING="1", STATUS="stopping")
+            self._shutdown()
             server.shutdown()
-            server.server_close()
+            api.join(timeout=5)
+            listener.close()
             self.socket.unlink(missing_ok=True)
+            self.store.close()
+
+    def _shutdown(self) -> None:
+        """Stop feeding the printer (heaters off) and the planner; their jobs end or are queued again."""
+        with self._lock:
+            printing, planning = self._printing, self._planning
+        if printing is not None:
+            job_id, link, thread = printing
+            link.cancel("the daemon is stopping")
+            thread.join(timeout=15)
+        if planning is not None:
+            job_id, proc, attempt = planning
+            proc.terminate()
+            proc.join(timeout=5)
+            self.store.set_state(job_id, "queued", only_from=("planning",))
+            shutil.rmtree(attempt, ignore_errors=True)
 
     def stop(self) -> None:
         self._stop.set()
 
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+_DEFAULT_LIMITS = PlanLimits()
 
 
 @app.command()
@@ -222,11 +497,25 @@ def main_command(printer: str = typer.Option(None, "--printer", envvar="ARXELD_P
                                              help="serial device or pyserial URL of the printer"),
                  profile: str = typer.Option("generic-marlin-delta", "--profile", envvar="ARXELD_PROFILE"),
                  state_dir: Path = typer.Option(None, "--state-dir", help="[default: $STATE_DIRECTORY or XDG state]"),
-                 runtime_dir: Path = typer.Option(None, "--runtime-dir", help="[default: $RUNTIME_DIRECTORY or XDG runtime]")) -> None:
+                 runtime_dir: Path = typer.Option(None, "--runtime-dir",
+                                                  help="[default: $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/arxeld, "
+                                                       "else run/ in the state directory]"),
+                 max_cells: int = typer.Option(_DEFAULT_LIMITS.max_cells, "--max-cells", min=1,
+                                               help="largest base grid a plan may allocate (nx·ny·nz)"),
+                 max_leaves: int = typer.Option(_DEFAULT_LIMITS.max_leaves, "--max-leaves", min=1,
+                                                help="most arxels a plan may have after subdivision"),
+                 max_connections: int = typer.Option(ServerLimits.max_connections, "--max-connections", min=1,
+                                                     help="open API connections; more are answered 503"),
+                 request_timeout: float = typer.Option(ServerLimits.header_timeout_s, "--request-timeout", min=0.1,
+                                                       help="seconds a client has to send a request's head "
+                                                            "(and to keep its body moving)")) -> None:
     """Run the arxeld host daemon: job queue, planner and printer link, API on a Unix socket."""
-    state, runtime = state_dir or paths.state_dir(), runtime_dir or paths.runtime_dir()
+    state = state_dir or paths.state_dir()
+    runtime = runtime_dir or paths.runtime_dir(state)
+    server_limits = ServerLimits(max_connections=max_connections, header_timeout_s=request_timeout,
+                                 idle_timeout_s=request_timeout)
     try:
-        daemon = Daemon(state, runtime, printer, profile)
+        daemon = Daemon(state, runtime, printer, profile, PlanLimits(max_cells, max_leaves), server_limits)
     except ArxelError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -12,6 +12,7 @@ import sqlite3
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 from ..facts import FINAL_STATES as FINAL
 from ..facts import JOB_STATES as STATES
@@ -41,12 +42,40 @@ class JobStore:
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute(_SCHEMA)
 
-    def create(self, name: str, kind: str, autostart: bool = True) -> int:
+    def create(self, name: str, kind: str, autostart: bool = True, state: str = "queued",
+               prepare: Callable[[int], None] | None = None) -> int:
+        """Insert a job; ``prepare(id)`` puts its files in place before the row commits.
+
+        If ``prepare`` raises, the row is rolled back: a refused upload leaves no job behind,
+        and no other thread sees a job whose files are not there yet.
+        """
         now = time.time()
         with self._lock:
-            cur = self._db.execute("INSERT INTO jobs (name, kind, state, autostart, created, updated) "
-                                   "VALUES (?, ?, 'queued', ?, ?, ?)", (name, kind, int(autostart), now, now))
-            return int(cur.lastrowid)
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                cur = self._db.execute("INSERT INTO jobs (name, kind, state, autostart, created, updated) "
+                                       "VALUES (?, ?, ?, ?, ?, ?)", (name, kind, state, int(autostart), now, now))
+                job_id = int(cur.lastrowid)
+                if prepare is not None:
+                    prepare(job_id)
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+            return job_id
+
+    def delete(self, job_id: int, only_from: tuple = ()) -> bool:
+        """Remove a job's row (in one of ``only_from``); its files are the caller's."""
+        query, args = "DELETE FROM jobs WHERE id = ?", [job_id]
+        if only_from:
+            query += f" AND state IN ({','.join('?' * len(only_from))})"
+            args += list(only_from)
+        with self._lock:
+            return self._db.execute(query, args).rowcount == 1
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
 
     def set_autostart(self, job_id: int, on: bool) -> None:
         with self._lock:
