@@ -1,14 +1,19 @@
 """The arxeld daemon end to end: a real SQLite file, HTTP over a real Unix socket, a real
 pty to the mock printer, and kill -9."""
 
+import concurrent.futures
 import io
+import json
 import os
 import re
+import shutil
 import signal
+import socket
 import stat
 import subprocess
 import sys
 import tarfile
+import tempfile
 import time
 
 import pytest
@@ -44,17 +49,20 @@ def poll(check, what, timeout=20.0):
 
 
 class Daemon:
-    def __init__(self, tmp_path, printer=None):
+    def __init__(self, tmp_path, printer=None, extra=()):
         self.state, self.run = tmp_path / "state", tmp_path / "run"
         self.sock = self.run / "arxeld.sock"
         self.printer = printer
+        self.extra = list(extra)
         self.proc = None
 
-    def start(self):
+    def args(self):
         args = [sys.executable, "-c", "from arxeld.daemon import main; main()",
-                "--state-dir", str(self.state), "--runtime-dir", str(self.run)]
-        if self.printer:
-            args += ["--printer", self.printer]
+                "--state-dir", str(self.state), "--runtime-dir", str(self.run)] + self.extra
+        return args + (["--printer", self.printer] if self.printer else [])
+
+    def start(self):
+        args = self.args()
         self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 20
         while True:  # a socket file left by a killed daemon does not count: it must answer
@@ -113,8 +121,8 @@ def mock_printer(tmp_path):
 def daemon(tmp_path):
     made = []
 
-    def make(printer=None):
-        d = Daemon(tmp_path, printer).start()
+    def make(printer=None, extra=()):
+        d = Daemon(tmp_path, printer, extra).start()
         made.append(d)
         return d
 
@@ -315,3 +323,281 @@ def test_malformed_uploads_are_400_not_crashes(daemon):
     assert d.api("GET", "/status")["printer"] is None  # still serving
     assert d.api("GET", "/jobs") == []  # and no half-made job was left behind
     assert list((d.state / "jobs").iterdir()) == [] and list((d.state / "spool").iterdir()) == []
+
+
+# --- hostile clients and operators (issue 8) --------------------------------------------------
+
+def raw_request(sock_path, data, timeout=10.0):
+    """Send raw bytes on a fresh connection; return (status, headers text, JSON body)."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout)
+    s.connect(str(sock_path))
+    try:
+        s.sendall(data)
+        reply = b""
+        while chunk := s.recv(65536):
+            reply += chunk
+    finally:
+        s.close()
+    head, _, body = reply.partition(b"\r\n\r\n")
+    return int(head.split()[1]), head.decode("ascii"), json.loads(body)
+
+
+def assert_nothing_left(d):
+    assert d.api("GET", "/jobs") == []
+    assert list((d.state / "jobs").iterdir()) == [] and list((d.state / "spool").iterdir()) == []
+
+
+def test_every_malformed_request_gets_a_json_answer(daemon):
+    d = daemon()
+    cases = [
+        (b"POST /jobs/1/cancel HTTP/1.1\r\nContent-Length: 4\r\n\r\n\xff\xfe\xfd\xfc", 400, "not UTF-8"),
+        (b"POST /jobs HTTP/1.1\r\nContent-Length: -1\r\n\r\n", 400, "Content-Length"),
+        (b"POST /jobs HTTP/1.1\r\nContent-Length: abc\r\n\r\n", 400, "Content-Length"),
+        (b"POST /jobs HTTP/1.1\r\nContent-Length: 1e3\r\n\r\n", 400, "Content-Length"),
+        ("POST /jobs HTTP/1.1\r\nContent-Length: ١٢\r\n\r\n".encode(), 400, "not ASCII"),
+        (b"POST /jobs HTTP/1.1\r\nContent-Length: 99999999999\r\n\r\n", 413, "larger than"),
+        (b"POST /jobs HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n", 411, "Content-Length"),
+        (b"GET /jobs/99999999999999999999999999 HTTP/1.1\r\n\r\n", 404, "no job"),
+        (b"GET /jobs/9223372036854775807 HTTP/1.1\r\n\r\n", 404, "no job"),
+        (b"GET /jobs/%D9%A1 HTTP/1.1\r\n\r\n", 404, "no such endpoint"),
+        ("GET /jobs/١ HTTP/1.1\r\n\r\n".encode(), 400, "not ASCII"),
+        (b"PUT /jobs HTTP/1.1\r\nContent-Length: 2\r\n\r\n{}", 405, "use GET, POST"),
+        (b"DELETE /status HTTP/1.1\r\n\r\n", 405, "use GET"),
+        (b"BREW /coffee\r\n\r\n", 400, "malformed request line"),
+        (b"GET /jobs HTTP/1.1\r\nX-Big: " + b"a" * 20000 + b"\r\n\r\n", 431, "head larger"),
+    ]
+    for data, status, words in cases:
+        code, head, body = raw_request(d.sock, data)
+        assert (code, words in body["error"]) == (status, True), (data[:60], code, body)
+        assert "Content-Type: application/json" in head
+        if code == 405:
+            assert "Allow: " in head
+    with pytest.raises(ArxelError, match='"print" must be true or false'):
+        d.api_upload({"submit.json": b'{"name": "x", "print": "false"}', "print.gcode": b"G28\n"})
+    assert_nothing_left(d)
+
+
+def test_jobs_cannot_reach_outside_their_upload(daemon):
+    d = daemon()
+    outside = EXAMPLES / "meshes" / "ulna.stl"
+    mesh = (EXAMPLES / "meshes" / "ulna.stl").read_bytes()
+    refused = [
+        ({"job.yaml": f"mesh: {outside}\n".encode()}, (), "mesh: '"),
+        ({"job.yaml": b"mesh: ../../../../../../examples/meshes/ulna.stl\n"}, (), "mesh: '../"),
+        ({"job.yaml": b"mesh: f0.stl\n"}, [("f0.stl", str(outside))], "not a plain file"),
+        ({"job.yaml": b"mesh: f0.stl\nprofile: /etc/passwd\n", "f0.stl": mesh}, (), "profile: '/etc/passwd' is neither"),
+        ({"job.yaml": b"mesh: f0.stl\nstages: {discretise: this}\n", "f0.stl": mesh}, (), "stages.discretise: 'this'"),
+    ]
+    for members, links, words in refused:
+        with pytest.raises(ArxelError) as info:
+            d.api_raw_upload(make_tar({"submit.json": b'{"name": "evil"}'} | members, symlinks=links))
+        assert words in str(info.value) and str(d.state) not in str(info.value), str(info.value)
+        assert "not found" not in str(info.value)
+    assert_nothing_left(d)
+
+
+def test_too_long_gcode_line_is_refused_at_submission_with_its_number(daemon, tmp_path):
+    d = daemon()
+    gcode = tmp_path / "long.gcode"
+    gcode.write_text("G28\n; a comment\nM117 " + "x" * 10_000 + "\nG1 X1\n")
+    result = run_cli("submit", gcode, "--socket", d.sock)
+    assert result.returncode == 2 and "line 3: the command is 10005 characters" in result.stderr, result.stderr
+    assert "max_cmd_size" in result.stderr
+    assert_nothing_left(d)
+
+
+def test_upload_is_streamed_to_disk_and_a_refused_one_leaves_nothing(daemon, tmp_path):
+    d = daemon()
+    filler = tmp_path / "filler.bin"
+    with filler.open("wb") as f:
+        f.truncate(96 * 1024 * 1024)
+    size = filler.stat().st_size
+
+    def upload(job_yaml):
+        buf = tempfile.TemporaryFile()
+        with tarfile.open(fileobj=buf, mode="w") as tar:
+            for name, data in (("submit.json", b'{"name": "big"}'), ("job.yaml", job_yaml)):
+                info = tarfile.TarInfo(name)
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+            tar.add(EXAMPLES / "meshes" / "ulna.stl", arcname="f0.stl")
+            tar.add(filler, arcname="f1.bin")
+        return client.call(d.sock, "POST", "/jobs", upload=buf)
+
+    before = peak_rss(d.proc.pid)
+    with pytest.raises(ArxelError, match="scale"):
+        upload(b"mesh: f0.stl\nunits: m\nscale: .inf\n")
+    assert_nothing_left(d)
+    job = upload(b"mesh: f0.stl\nunits: m\nscale: 0.6667\nprofile: anycubic-kossel\n")
+    assert (d.state / "jobs" / str(job["id"]) / "input" / "f1.bin").stat().st_size == size
+    assert peak_rss(d.proc.pid) - before < size / 4, "the daemon held the upload in memory"
+
+
+def peak_rss(pid):
+    status = open(f"/proc/{pid}/status").read()
+    return int(re.search(r"VmHWM:\s+(\d+) kB", status)[1]) * 1024
+
+
+def test_second_daemon_is_refused_and_sigterm_stops_the_print_with_heaters_off(tmp_path, daemon):
+    log = tmp_path / "slow.txt"
+    mock = subprocess.Popen([sys.executable, "-m", "arxeld.mock.cli", "--pty", "--log", str(log), "speedup=5"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        d = daemon(printer=mock.stdout.readline().strip())
+        gcode = tmp_path / "slow.gcode"
+        gcode.write_text("M104 S200\nM140 S60\n" + "".join(f"G1 X{i % 2 * 20} F1200\n" for i in range(500)))
+        job = d.submit(gcode)
+        d.wait(job["id"], states=("printing",))
+        poll(lambda: any(c.startswith("G1") for c in log.read_text().splitlines()), "a move ran")
+        second = subprocess.run(Daemon(tmp_path, "/dev/ttyNOPE9").args(), capture_output=True, text=True, timeout=30)
+        assert second.returncode == 2 and "another arxeld" in second.stderr and "already running" in second.stderr
+        assert d.sock.exists() and d.api("GET", f"/jobs/{job['id']}")["state"] == "printing"
+        d.proc.send_signal(signal.SIGTERM)
+        assert d.proc.wait(timeout=20) == 0
+        poll(lambda: {"M104 S0", "M140 S0"} <= set(log.read_text().splitlines()), "the heaters were commanded off")
+        assert len([c for c in log.read_text().splitlines() if c.startswith("G1")]) < 100
+        again = daemon()
+        job = again.api("GET", f"/jobs/{job['id']}")
+        assert job["state"] == "interrupted" and "daemon was stopped" in job["reason"]
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
+
+
+def _planner_of(pid):
+    """The pid of the daemon's planner worker (a multiprocessing spawn child), or None."""
+    for task in os.listdir(f"/proc/{pid}/task"):
+        for child in open(f"/proc/{pid}/task/{task}/children").read().split():
+            if b"spawn_main" in open(f"/proc/{child}/cmdline", "rb").read():
+                return int(child)
+    return None
+
+
+def _gone(pid):
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_later(tmp_path, daemon):
+    shutil.copy(EXAMPLES / "meshes" / "ulna.stl", tmp_path / "ulna.stl")
+    job_file = tmp_path / "big.yaml"  # about 3 s of planning here
+    job_file.write_text("mesh: ulna.stl\nunits: m\nscale: 1.5\nresolution: 2\n")
+    d = daemon()
+    job = d.submit(job_file)
+    d.wait(job["id"], states=("planning",))
+    poll(lambda: _planner_of(d.proc.pid) is not None, "the planner started")
+    planner = _planner_of(d.proc.pid)
+    d.kill9()
+    poll(lambda: _gone(planner), "the planner died with the daemon", timeout=10)
+    again = daemon()
+    done = again.wait(job["id"], timeout=90)
+    assert done["state"] == "done", done
+    assert done["artifacts"] == ["grid.json", "report.json"] and done["report"]["arxels"]["leaves"] > 0
+    assert [p.name for p in (again.state / "jobs" / str(job["id"])).iterdir() if p.name != "input"] == ["out"]
+
+
+def test_idle_connection_flood_does_not_lock_out_clients(daemon):
+    d = daemon(extra=["--max-connections", "64"])
+    held = []
+    try:
+        for _ in range(1000):
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.connect(str(d.sock))
+            held.append(s)
+        result = run_cli("jobs", "--socket", d.sock, timeout=30)
+        assert result.returncode == 0 and "id" in result.stdout, result.stderr
+        # The cap held: the daemon keeps no more than its 64 connections (plus its own files).
+        assert len(os.listdir(f"/proc/{d.proc.pid}/fd")) < 64 + 40
+    finally:
+        for s in held:
+            s.close()
+
+
+def test_slow_requests_time_out_with_408(daemon):
+    d = daemon(extra=["--request-timeout", "0.5"])
+    for partial in (b"GET /jobs HTTP/1.1\r\n", b"POST /jobs/1/cancel HTTP/1.1\r\nContent-Length: 100\r\n\r\n{"):
+        t0 = time.monotonic()
+        code, _, body = raw_request(d.sock, partial)
+        assert code == 408 and "in time" in body["error"] and time.monotonic() - t0 < 5
+
+
+def test_200_submissions_from_8_concurrent_clients_are_all_accounted_for(daemon, tmp_path):
+    d = daemon()
+
+    def client_thread(t):
+        ids = []
+        for i in range(25):
+            gcode = tmp_path / f"t{t}-{i}.gcode"
+            gcode.write_text(f"M117 t{t} n{i}\n")
+            ids.append((d.submit(gcode, print_it=False)["id"], gcode.read_text()))
+        return ids
+
+    with concurrent.futures.ThreadPoolExecutor(8) as pool:
+        submitted = [x for ids in pool.map(client_thread, range(8)) for x in ids]
+    assert len({job_id for job_id, _ in submitted}) == 200
+    assert len(d.api("GET", "/jobs")) == 200
+    for job_id, text in submitted:
+        assert (d.state / "jobs" / str(job_id) / "print.gcode").read_text() == text
+
+
+def test_rm_removes_a_finished_job_and_its_files(daemon, tmp_path):
+    d = daemon()
+    gcode = tmp_path / "a.gcode"
+    gcode.write_text("G28\n")
+    job = d.submit(gcode, print_it=False)
+    folder = d.state / "jobs" / str(job["id"])
+    assert folder.is_dir()
+    with pytest.raises(ArxelError, match="cancel it first"):
+        d.api("DELETE", f"/jobs/{job['id']}")
+    d.api("POST", f"/jobs/{job['id']}/cancel", {})
+    result = run_cli("rm", job["id"], "--socket", d.sock)
+    assert result.returncode == 0, result.stderr
+    assert not folder.exists() and d.api("GET", "/jobs") == []
+    with pytest.raises(ArxelError, match="no job"):
+        d.api("GET", f"/jobs/{job['id']}")
+
+
+def test_state_is_private_and_an_existing_runtime_dir_keeps_its_mode(tmp_path, daemon):
+    (tmp_path / "run").mkdir(mode=0o755)
+    os.chmod(tmp_path / "run", 0o755)
+    d = daemon()
+    assert stat.S_IMODE(os.stat(d.state).st_mode) == 0o750
+    assert stat.S_IMODE(os.stat(d.state / "arxeld.sqlite3").st_mode) == 0o640
+    assert stat.S_IMODE(os.stat(d.run).st_mode) == 0o755
+    assert stat.S_IMODE(os.stat(d.sock).st_mode) == 0o660
+
+
+def test_without_a_runtime_dir_the_socket_goes_under_the_state_dir(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("XDG_RUNTIME_DIR", "RUNTIME_DIRECTORY")}
+    env["XDG_STATE_HOME"] = str(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-c", "from arxeld.daemon import main; main()"], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        sock = tmp_path / "arxeld" / "run" / "arxeld.sock"
+        poll(lambda: sock.exists() or proc.poll() is not None, "the socket appeared")
+        result = subprocess.run([sys.executable, "-m", "arxeld.cli", "jobs"], env=env, capture_output=True, text=True)
+        assert result.returncode == 0, result.stderr  # the client finds it the same way
+        assert stat.S_IMODE(os.stat(sock.parent).st_mode) == 0o750
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_systemd_unit_scores_2_5_or_less_and_still_reaches_usb_serial():
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is not installed")
+    from conftest import ROOT
+
+    unit = ROOT / "systemd" / "arxeld.service"
+    result = subprocess.run([analyze, "security", "--offline=true", str(unit)], capture_output=True, text=True)
+    if "--offline" in result.stderr and "unrecognized" in result.stderr:
+        pytest.skip("this systemd-analyze has no offline security check")
+    score = float(re.search(r"Overall exposure level for arxeld.service: ([0-9.]+)", result.stdout)[1])
+    assert score <= 2.5, result.stdout
+    text = unit.read_text()
+    assert "DeviceAllow=char-ttyACM rw" in text and "DeviceAllow=char-ttyUSB rw" in text
+    assert re.search(r"^LimitNOFILE=\d+", text, re.M)

@@ -35,7 +35,7 @@ SQLITE_MAX_ID = 2**63 - 1
 class ServerLimits:
     """Resource limits of the API server; ``arxeld --help`` names the options that set them."""
 
-    max_connections: int = 512  # open connections; more are answered 503 and closed
+    max_connections: int = 256  # open connections; at the cap the oldest idle one makes room
     backlog: int = 256  # listen(2) queue: bursts of connects wait here instead of failing
     header_timeout_s: float = 10.0  # from connect to the end of the request head
     body_rate_bytes_s: int = 64 * 1024  # slowest accepted body: deadline = head + size / rate
@@ -182,13 +182,26 @@ class ApiServer:
                 print(f"arxeld: accept failed: {exc}", file=sys.stderr)
                 return
             sock.setblocking(False)
-            if len(self._conns) >= self.limits.max_connections:
+            if len(self._conns) >= self.limits.max_connections and not self._evict_idle():
                 self._send_now(sock, _response(503, {"error": "too many connections; try again"}))
                 continue
             now = time.monotonic()
             conn = _Conn(sock, now + self.limits.header_timeout_s, last_byte=now)
             self._conns[sock.fileno()] = conn
             self._sel.register(sock, selectors.EVENT_READ, conn)
+
+    def _evict_idle(self) -> bool:
+        """Make room by closing the oldest connection that has not sent a request head yet.
+
+        Connections that hold a slot without asking anything are the cheapest to lose: a
+        client that means it sends its head at once. So a flood of idle connections cannot
+        lock out a real request.
+        """
+        for conn in self._conns.values():  # oldest first
+            if conn.request is None:
+                self._drop(conn)
+                return True
+        return False
 
     def _send_now(self, sock: socket.socket, data: bytes) -> None:
         """Best effort, never blocking: for refusals the loop cannot wait on."""

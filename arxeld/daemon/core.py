@@ -505,7 +505,7 @@ def main_command(printer: str = typer.Option(None, "--printer", envvar="ARXELD_P
                  max_leaves: int = typer.Option(_DEFAULT_LIMITS.max_leaves, "--max-leaves", min=1,
                                                 help="most arxels a plan may have after subdivision"),
                  max_connections: int = typer.Option(ServerLimits.max_connections, "--max-connections", min=1,
-                                                     help="open API connections; more are answered 503"),
+                                                     help="open API connections; at the cap the oldest idle one is closed"),
                  request_timeout: float = typer.Option(ServerLimits.header_timeout_s, "--request-timeout", min=0.1,
                                                        help="seconds a client has to send a request's head "
                                                             "(and to keep its body moving)")) -> None:
