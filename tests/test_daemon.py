@@ -601,3 +601,33 @@ def test_systemd_unit_scores_2_5_or_less_and_still_reaches_usb_serial():
     text = unit.read_text()
     assert "DeviceAllow=char-ttyACM rw" in text and "DeviceAllow=char-ttyUSB rw" in text
     assert re.search(r"^LimitNOFILE=\d+", text, re.M)
+
+
+def test_client_waits_for_a_full_backlog_instead_of_failing(daemon):
+    d = daemon()
+    d.proc.send_signal(signal.SIGSTOP)  # a busy daemon: nothing is accepted while it is stopped
+    queued = []
+    try:
+        while True:  # fill the listen queue until the kernel says EAGAIN
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.setblocking(False)
+            try:
+                s.connect(str(d.sock))
+            except BlockingIOError:
+                s.close()
+                break
+            queued.append(s)
+            assert len(queued) < 10_000
+        t0 = time.monotonic()
+        with pytest.raises(ArxelError, match="connection queue stayed full"):
+            client.call(d.sock, "GET", "/jobs", timeout=1.0)  # retried for its whole timeout, then one line
+        assert time.monotonic() - t0 >= 0.9
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            answer = pool.submit(client.call, d.sock, "GET", "/jobs")
+            d.proc.send_signal(signal.SIGCONT)
+            assert answer.result(timeout=20) == []
+        assert len(queued) >= 200  # the daemon's backlog, not the kernel's default of a few
+    finally:
+        d.proc.send_signal(signal.SIGCONT)
+        for s in queued:
+            s.close()

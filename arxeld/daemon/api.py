@@ -309,6 +309,9 @@ class ApiServer:
         conn.remaining = length
         conn.deadline += length / self.limits.body_rate_bytes_s
         if conn.route is not None and conn.route.upload and conn.error is None:
+            spooling = sum(c.remaining for c in self._conns.values() if c.spool is not None)
+            if spooling + length > 2 * self.limits.max_upload_bytes:  # the disk is shared with the jobs
+                raise HttpError(503, "too many uploads at once; try again when they are done")
             conn.spool = tempfile.NamedTemporaryFile(dir=self.spool_dir, prefix="upload-", delete=False)
             conn.request.body_file = Path(conn.spool.name)
 

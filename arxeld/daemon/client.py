@@ -45,9 +45,10 @@ class _UnixConnection(http.client.HTTPConnection):
                 return
             except BlockingIOError:  # the backlog is full: the daemon is busy, not gone
                 self.sock.close()
-                if time.monotonic() + pause > deadline:
+                left = deadline - time.monotonic()
+                if left <= 0:
                     raise TimeoutError("the daemon's connection queue stayed full") from None
-                time.sleep(pause)
+                time.sleep(min(pause, left))
                 pause = min(pause * 2, 0.25)
 
 
