@@ -152,10 +152,12 @@ def jobs(socket: Path = _socket_option()) -> None:
 
 
 def _progress_text(progress: dict | None) -> str:
-    """``1200/5000 lines, ETA 3m20s`` for a running print, else nothing."""
+    """``1200/5000 lines, ETA 3m20s`` (lines the firmware acknowledged) for a running print, else nothing."""
     if not progress:
         return ""
-    text = f"{progress['lines_sent']}/{progress['lines_total']} lines"
+    text = f"{progress['lines_acknowledged']}/{progress['lines_total']} lines"
+    if progress.get("paused"):
+        text += ", paused"
     eta = progress.get("eta_s")
     return text + (f", ETA {int(eta // 60)}m{int(eta % 60):02d}s" if eta is not None else "")
 

@@ -402,7 +402,7 @@ def test_too_long_gcode_line_is_refused_at_submission_with_its_number(daemon, tm
     gcode = tmp_path / "long.gcode"
     gcode.write_text("G28\n; a comment\nM117 " + "x" * 10_000 + "\nG1 X1\n")
     result = run_cli("submit", gcode, "--socket", d.sock)
-    assert result.returncode == 2 and "line 3: the command is 10005 characters" in result.stderr, result.stderr
+    assert result.returncode == 2 and "line 3: with its line number and checksum the command is 10020 bytes" in result.stderr, result.stderr
     assert "max_cmd_size" in result.stderr
     assert_nothing_left(d)
 
@@ -474,11 +474,16 @@ def _planner_of(pid):
     return None
 
 
-def _gone(pid):
+def _proc_state(pid):
+    """The state letter of a process (R, S, T, Z, ...), or None when it no longer exists."""
     try:
-        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
     except FileNotFoundError:
-        return True
+        return None
+
+
+def _gone(pid):
+    return _proc_state(pid) in (None, "Z", "X")
 
 
 def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_later(tmp_path, daemon):
@@ -608,6 +613,7 @@ def test_client_waits_for_a_full_backlog_instead_of_failing(daemon):
     d.proc.send_signal(signal.SIGSTOP)  # a busy daemon: nothing is accepted while it is stopped
     queued = []
     try:
+        poll(lambda: _proc_state(d.proc.pid) == "T", "the daemon stopped")
         while True:  # fill the listen queue until the kernel says EAGAIN
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             s.setblocking(False)

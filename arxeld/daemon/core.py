@@ -282,39 +282,48 @@ class Daemon:
         report = d / "out" / REPORT_JSON
         if report.is_file():
             out["report"] = json.loads(report.read_text())
-        if self._progress.get("job") == job["id"]:
-            out["progress"] = self.progress()
+        progress = self.progress()
+        if progress and progress["job"] == job["id"]:
+            out["progress"] = progress
         return out
 
-    def progress(self) -> dict:
-        """The running print: lines sent of the total, elapsed time and an ETA."""
-        p = dict(self._progress)
-        if not p:
-            return {}
-        elapsed = time.monotonic() - p.pop("t0")
-        sent, total, estimate = p["lines_sent"], p["lines_total"], p.pop("estimate_s")
-        left = 1 - sent / total if total else 0.0
-        eta = estimate * left if estimate else (elapsed / sent * (total - sent) if sent else None)
-        return dict(p, elapsed_s=round(elapsed, 1), eta_s=round(eta, 1) if eta is not None else None)
+    def progress(self) -> dict | None:
+        """The running print: lines acknowledged of the total, elapsed time and an ETA.
+
+        The ETA scales the plan's own estimate (``estimate.print_s`` in report.json) by the
+        part still to print; without one it extrapolates from the time so far.
+        """
+        with self._lock:
+            printing, meta = self._printing, dict(self._progress)
+        if printing is None or not meta:
+            return None
+        status = printing[1].status()
+        acked, total = status["job"]["acknowledged"], status["job"]["total"]
+        elapsed = time.monotonic() - meta["t0"]
+        if meta["estimate_s"] and total:
+            eta = meta["estimate_s"] * (1 - acked / total)
+        else:
+            eta = elapsed / acked * (total - acked) if acked and total else None
+        return {"job": printing[0], "lines_acknowledged": acked, "lines_sent": status["job"]["sent"],
+                "lines_total": total, "paused": status["paused"], "elapsed_s": round(elapsed, 1),
+                "eta_s": round(eta, 1) if eta is not None else None}
 
     def list_jobs(self) -> list[dict]:
         jobs = self.store.list()
+        progress = self.progress()
         for job in jobs:
-            if self._progress.get("job") == job["id"]:
-                job["progress"] = self.progress()
+            if progress and progress["job"] == job["id"]:
+                job["progress"] = progress
         return jobs
 
     def status(self) -> dict:
+        """The daemon, its printer link (firmware, temperatures with targets) and the current job."""
         with self._lock:
             printing, planning = self._printing, self._planning
-        link = None
-        if printing is not None:
-            proto = printing[1].protocol
-            link = {"state": proto.state, "capabilities": dict(proto.capabilities),
-                    "temperatures": dict(proto.temperatures)}
-        return {"printer": self.printer, "profile": self.profile.name, "link": link,
+        return {"printer": self.printer, "profile": self.profile.name,
+                "link": printing[1].status() if printing else {"state": "closed"},
                 "printing": printing[0] if printing else None, "planning": planning[0] if planning else None,
-                "progress": self.progress() if printing else None}
+                "progress": self.progress()}
 
     def routes(self) -> list[Route]:
         """The API: every endpoint the daemon serves (``GET /openapi.json`` would describe these)."""
@@ -408,15 +417,15 @@ class Daemon:
             gcode = self.gcode_path(job)
             report = self.job_dir(job_id) / "out" / REPORT_JSON
             estimate = json.loads(report.read_text()).get("estimate", {}).get("print_s") if report.is_file() else None
-            self._progress = {"job": job_id, "lines_sent": 0, "lines_total": sum(1 for _ in gcodefile.file_commands(gcode)),
-                              "t0": time.monotonic(), "estimate_s": estimate}
+            total = sum(1 for _ in gcodefile.file_commands(gcode))
+            with self._lock:
+                self._progress = {"t0": time.monotonic(), "estimate_s": estimate}
             self.notify.send(STATUS=f"printing job {job_id}")
 
             def on_progress(stats) -> None:
                 self._heartbeat = time.monotonic()
-                self._progress["lines_sent"] = stats.job_lines_sent
 
-            result = link.run_job(gcodefile.file_commands(gcode), on_progress=on_progress)
+            result = link.run_job(gcodefile.file_commands(gcode), on_progress=on_progress, total=total)
             if result.finished:
                 self.store.set_state(job_id, "done", only_from=("printing",))
             elif self._stop.is_set():

@@ -11,12 +11,7 @@ from pathlib import Path
 from typing import Iterator
 
 from ..errors import ArxelError
-from ..gcode.lines import clean
-
-# What the link adds around a command: "N<line> " before it and "*<checksum>" after it. Eight
-# digits of line number cover 99,999,999 lines; longer files are refused.
-MAX_LINES = 99_999_999
-_FRAMING = len("N99999999 *255")
+from ..gcode.lines import MAX_LINE_NUMBER, clean, too_long_lines
 
 
 def file_commands(path: Path) -> Iterator[str]:
@@ -29,33 +24,35 @@ def file_commands(path: Path) -> Iterator[str]:
                     yield command
 
 
-def check(path: Path, max_cmd_size: int, name: str) -> int:
-    """Refuse a file the firmware could not take; return its number of commands.
-
-    Marlin keeps at most ``max_cmd_size - 1`` characters of a line: a longer one is cut, fails
-    its checksum and is resent until the link gives up, far into the print. So a line that
-    would not fit with its line number and checksum is refused now, with its line number.
-    """
-    room = max_cmd_size - 1 - _FRAMING
-    count = 0
+def _ascii_lines(path: Path, name: str) -> Iterator[str]:
     with path.open("rb") as f:
         for lineno, raw in enumerate(f, start=1):
             try:
-                text = raw.decode("ascii")
+                yield raw.decode("ascii").rstrip("\r\n")
             except UnicodeDecodeError:
                 raise ArxelError(name, f"line {lineno}", "is not ASCII", "export the G-code as plain ASCII") from None
-            for line in text.splitlines():
-                command = clean(line)
-                if not command:
-                    continue
-                if len(command) > room:
-                    raise ArxelError(name, f"line {lineno}", f"the command is {len(command)} characters; with its "
-                                     f"line number and checksum it does not fit the firmware's {max_cmd_size}-byte "
-                                     "command buffer (profile firmware.max_cmd_size)",
-                                     f"keep commands to {room} characters, or raise max_cmd_size in the profile "
-                                     "if the firmware was built with a larger MAX_CMD_SIZE")
-                count += 1
-    if count > MAX_LINES:
-        raise ArxelError(name, None, f"{count} commands is more than the {MAX_LINES} the daemon numbers",
+
+
+def check(path: Path, max_cmd_size: int, name: str) -> None:
+    """Refuse a file the firmware could not take, naming the first bad line.
+
+    Marlin keeps at most ``max_cmd_size`` bytes of a numbered line: a longer one is cut,
+    fails its checksum and is resent until the link gives up, far into the print. So such a
+    line is refused when the job arrives (the link's own rule, ``too_long_lines``).
+    """
+    count = 0
+
+    def counted(lines: Iterator[str]) -> Iterator[str]:
+        nonlocal count
+        for line in lines:
+            count += 1 if clean(line) else 0
+            yield line
+
+    for lineno, length in too_long_lines(counted(_ascii_lines(path, name)), max_cmd_size):
+        raise ArxelError(name, f"line {lineno}", f"with its line number and checksum the command is {length} bytes, "
+                         f"more than the firmware's {max_cmd_size}-byte command buffer (profile firmware.max_cmd_size)",
+                         "shorten or split the command, or raise max_cmd_size in the profile if the firmware "
+                         "was built with a larger MAX_CMD_SIZE")
+    if count > MAX_LINE_NUMBER:
+        raise ArxelError(name, None, f"{count} commands is more than the {MAX_LINE_NUMBER} a print can number",
                          "split the print into several jobs")
-    return count
