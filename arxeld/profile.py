@@ -87,6 +87,10 @@ class Temperatures(_Strict):
 class GcodeTemplates(_Strict):
     start: str = ""
     end: str = ""
+    # Sent when a print is paused and before it resumes (as OctoPrint's pause scripts):
+    # e.g. pause "G60 S0 / G91 / G1 Z10 / G90 / G1 X0 Y-120" parks, resume "G61 XYZ S0" returns.
+    pause: str = ""
+    resume: str = ""
 
 
 class Firmware(_Strict):

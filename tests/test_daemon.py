@@ -501,7 +501,7 @@ def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_la
     done = again.wait(job["id"], timeout=90)
     assert done["state"] == "done", done
     assert done["artifacts"] == ["grid.json", "report.json"] and done["report"]["arxels"]["leaves"] > 0
-    assert [p.name for p in (again.state / "jobs" / str(job["id"])).iterdir() if p.name != "input"] == ["out"]
+    assert sorted(p.name for p in (again.state / "jobs" / str(job["id"])).iterdir()) == ["input", "log.txt", "out"]
 
 
 def test_idle_connection_flood_does_not_lock_out_clients(daemon):

@@ -10,6 +10,7 @@ in memory. Every answer, errors included, is a JSON object; the connection then 
 
 from __future__ import annotations
 
+import hmac
 import json
 import os
 import re
@@ -81,14 +82,16 @@ class Request:
 @dataclass(frozen=True)
 class Route:
     method: str
-    template: str  # "/jobs/{id}": {id} is a job id
-    handler: Callable[[Request, dict], tuple[int, Any]]
+    template: str  # "/jobs/{id}": {id} is a job id, {name} a plain file name
+    handler: Callable[[Request, dict], tuple[int, Any]]  # data: JSON, or a Path to send as raw bytes
     summary: str
     upload: bool = False  # the body is an upload (spooled), not a small JSON object
 
     @property
     def pattern(self) -> re.Pattern:
-        return re.compile("^" + re.escape(self.template).replace(r"\{id\}", "(?P<id>[0-9]+)") + "$", re.ASCII)
+        pattern = re.escape(self.template).replace(r"\{id\}", "(?P<id>[0-9]+)")
+        pattern = pattern.replace(r"\{name\}", "(?P<name>[A-Za-z0-9][A-Za-z0-9._-]{0,120})")
+        return re.compile("^" + pattern + "$", re.ASCII)
 
 
 def route_for(routes: list[Route], method: str, path: str) -> tuple[Route, dict]:
@@ -98,12 +101,11 @@ def route_for(routes: list[Route], method: str, path: str) -> tuple[Route, dict]
         m = r.pattern.match(path)
         if m:
             if r.method == method:
-                params = {}
-                if "id" in m.groupdict():
-                    job_id = int(m["id"])
-                    if job_id > SQLITE_MAX_ID:
+                params: dict[str, Any] = dict(m.groupdict())
+                if "id" in params:
+                    params["id"] = int(m["id"])
+                    if params["id"] > SQLITE_MAX_ID:
                         raise HttpError(404, f"no job {m['id']}")
-                    params["id"] = job_id
                 return r, params
             allowed.append(r.method)
     if allowed:
@@ -119,6 +121,12 @@ def _response(status: int, data: Any, extra: dict[str, str] | None = None) -> by
     return ("\r\n".join(head) + "\r\n\r\n").encode("ascii") + body
 
 
+def _file_head(path: Path) -> bytes:
+    head = ["HTTP/1.1 200 OK", "Content-Type: application/octet-stream", f"Content-Length: {path.stat().st_size}",
+            f'Content-Disposition: attachment; filename="{path.name}"', "Connection: close"]
+    return ("\r\n".join(head) + "\r\n\r\n").encode("ascii")
+
+
 @dataclass
 class _Conn:
     sock: socket.socket
@@ -131,14 +139,18 @@ class _Conn:
     spool: Any = None  # an open spool file for an upload body
     error: HttpError | None = None  # answer this once the body has been read (and dropped)
     last_byte: float = 0.0
+    token: str | None = None  # what this connection's requests must carry (TCP), or None (the Unix socket)
 
 
 class ApiServer:
     """The selector loop and the worker pool; ``routes`` is the API."""
 
-    def __init__(self, sock: socket.socket, routes: list[Route], spool_dir: Path, limits: ServerLimits = ServerLimits()):
-        self.listener = sock
-        self.listener.setblocking(False)
+    def __init__(self, listeners: list[tuple[socket.socket, str | None]], routes: list[Route], spool_dir: Path,
+                 limits: ServerLimits = ServerLimits()):
+        """``listeners``: (listening socket, the token its clients must send, or None for none)."""
+        self.listeners = {sock: token for sock, token in listeners}
+        for sock in self.listeners:
+            sock.setblocking(False)
         self.routes = routes
         self.spool_dir = spool_dir
         self.limits = limits
@@ -152,12 +164,13 @@ class ApiServer:
     # -- the loop ----------------------------------------------------------------------------
 
     def serve_forever(self) -> None:
-        self._sel.register(self.listener, selectors.EVENT_READ, None)
+        for sock in self.listeners:
+            self._sel.register(sock, selectors.EVENT_READ, None)
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
         while not self._stop.is_set():
             for key, _ in self._sel.select(timeout=0.5):
-                if key.fileobj is self.listener:
-                    self._accept()
+                if key.fileobj in self.listeners:
+                    self._accept(key.fileobj)
                 elif key.fileobj is self._wake_r:
                     self._wake_r.recv(64)
                 else:
@@ -172,10 +185,10 @@ class ApiServer:
         self._wake_w.send(b"x")
         self._pool.shutdown(wait=True, cancel_futures=True)
 
-    def _accept(self) -> None:
+    def _accept(self, listener: socket.socket) -> None:
         for _ in range(64):  # a burst: take what is queued, then serve the others
             try:
-                sock, _ = self.listener.accept()
+                sock, _ = listener.accept()
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as exc:  # EMFILE and friends: keep serving the connections we have
@@ -186,7 +199,7 @@ class ApiServer:
                 self._send_now(sock, _response(503, {"error": "too many connections; try again"}))
                 continue
             now = time.monotonic()
-            conn = _Conn(sock, now + self.limits.header_timeout_s, last_byte=now)
+            conn = _Conn(sock, now + self.limits.header_timeout_s, last_byte=now, token=self.listeners[listener])
             self._conns[sock.fileno()] = conn
             self._sel.register(sock, selectors.EVENT_READ, conn)
 
@@ -264,7 +277,8 @@ class ApiServer:
                 data = rest
             self._body(conn, data)
         except HttpError as err:
-            self._refuse(conn, err, {"Allow": self._allow(conn)} if err.status == 405 else None)
+            extra = {"Allow": self._allow(conn)} if err.status == 405 else None
+            self._refuse(conn, err, {"WWW-Authenticate": "Bearer"} if err.status == 401 else extra)
 
     def _allow(self, conn: _Conn) -> str:
         path = conn.request.path if conn.request else ""
@@ -298,6 +312,9 @@ class ApiServer:
             raise HttpError(400, f"Content-Length must be a non-negative whole number of bytes, not {raw!r}")
         length = int(raw)
         try:
+            if conn.token is not None and not token_matches(headers, conn.token):
+                raise HttpError(401, "this listener needs the daemon's token: X-Api-Key: <token> or "
+                                "Authorization: Bearer <token>")
             conn.route, conn.params = route_for(self.routes, method, path)
         except HttpError as err:
             if length > self.limits.max_json_bytes:
@@ -350,18 +367,47 @@ class ApiServer:
         finally:
             if req.body_file is not None:
                 req.body_file.unlink(missing_ok=True)
-        self._write_and_close(conn.sock, _response(status, data))
+        if isinstance(data, Path):
+            self._write_and_close(conn.sock, _file_head(data), data)
+        else:
+            self._write_and_close(conn.sock, _response(status, data))
 
-    def _write_and_close(self, sock: socket.socket, data: bytes) -> None:
+    def _write_and_close(self, sock: socket.socket, data: bytes, file: Path | None = None) -> None:
         try:
             sock.setblocking(True)
             sock.settimeout(self.limits.idle_timeout_s)
             sock.sendall(data)
+            if file is not None:
+                with file.open("rb") as f:
+                    sock.sendfile(f)
             sock.shutdown(socket.SHUT_WR)
         except OSError:
             pass
         finally:
             sock.close()
+
+
+def token_matches(headers: dict[str, str], token: str) -> bool:
+    """Whether the request carries ``token``, compared in constant time (no timing oracle)."""
+    given = headers.get("x-api-key")
+    if given is None:
+        scheme, _, value = headers.get("authorization", "").partition(" ")
+        given = value.strip() if scheme.lower() == "bearer" else ""
+    return hmac.compare_digest(given.encode(), token.encode())
+
+
+def tcp_listener(address: str, backlog: int) -> socket.socket:
+    """A listening TCP socket at ``HOST:PORT`` (``[v6]:PORT`` for IPv6)."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isascii() or not port.isdigit() or not host:
+        raise ValueError(f"{address!r} is not HOST:PORT")
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, int(port)))
+    sock.listen(backlog)
+    return sock
 
 
 def unix_listener(path: Path, backlog: int) -> socket.socket:

@@ -11,10 +11,13 @@ import http.client
 import io
 import json
 import re
+import shutil
 import socket
 import tarfile
 import tempfile
 import time
+import urllib.parse
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -52,46 +55,99 @@ class _UnixConnection(http.client.HTTPConnection):
                 pause = min(pause * 2, 0.25)
 
 
-def call(sock: Path, method: str, path: str, body: dict | None = None, upload: IO[bytes] | None = None,
-         timeout: float = 30.0) -> Any:
-    """One API call; a daemon that is not running, or refuses, is a clear ArxelError."""
-    conn = _UnixConnection(sock, timeout)
-    headers: dict[str, str] = {}
+@dataclass(frozen=True)
+class Target:
+    """Where the daemon is: its Unix socket, or ``http://HOST:PORT`` with its token."""
+
+    socket: Path | None = None
+    url: str | None = None
+    token: str | None = None
+
+    def connection(self, timeout: float) -> http.client.HTTPConnection:
+        if self.url is None:
+            return _UnixConnection(self.socket, timeout)
+        parts = urllib.parse.urlsplit(self.url)
+        if parts.scheme != "http" or not parts.hostname:
+            raise ArxelError(None, "--url", f"{self.url!r} is not an http://HOST:PORT address",
+                             "give the daemon's --listen address, e.g. http://printer.local:8750")
+        return http.client.HTTPConnection(parts.hostname, parts.port or 80, timeout=timeout, blocksize=256 * 1024)
+
+    def headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.token}"} if self.url and self.token else {}
+
+    def __str__(self) -> str:
+        return self.url or str(self.socket)
+
+
+def _target(where: Path | Target) -> Target:
+    return where if isinstance(where, Target) else Target(socket=Path(where))
+
+
+def _exchange(where: Path | Target, method: str, path: str, body: dict | None, upload: IO[bytes] | None,
+              timeout: float, sink: IO[bytes] | None = None) -> tuple[int, bytes]:
+    """Send one request; return the status and the body (or write a 200 body to ``sink``)."""
+    target = _target(where)
+    conn = target.connection(timeout)
+    headers = target.headers()
     data: Any = None
     if upload is not None:
         upload.seek(0, io.SEEK_END)
-        headers = {"Content-Type": "application/x-tar", "Content-Length": str(upload.tell())}
+        headers |= {"Content-Type": "application/x-tar", "Content-Length": str(upload.tell())}
         upload.seek(0)
         data = upload
     elif body is not None:
         data = json.dumps(body).encode()
-        headers = {"Content-Type": "application/json"}
+        headers |= {"Content-Type": "application/json"}
     try:
         try:
             conn.request(method, path, body=data, headers=headers)
         except (BrokenPipeError, ConnectionResetError):
             pass  # the daemon refused early (a body too large): its answer is still there to read
         resp = conn.getresponse()
-        raw = resp.read()
+        if sink is not None and resp.status == 200:
+            shutil.copyfileobj(resp, sink, 1024 * 1024)
+            return resp.status, b""
+        return resp.status, resp.read()
     except (FileNotFoundError, ConnectionRefusedError) as exc:
-        raise ArxelError(sock, None, f"no arxeld listening ({exc.strerror})",
-                         "start it (systemctl start arxeld, or run arxeld) or pass --socket") from None
+        raise ArxelError(target, None, f"no arxeld listening ({exc.strerror})",
+                         "start it (systemctl start arxeld, or run arxeld) or pass --socket / --url") from None
     except PermissionError:
-        raise ArxelError(sock, None, "permission denied", "add yourself to the daemon's group (arxeld)") from None
+        raise ArxelError(target, None, "permission denied", "add yourself to the daemon's group (arxeld)") from None
     except (http.client.HTTPException, ConnectionError, TimeoutError, OSError) as exc:
-        raise ArxelError(sock, None, f"the daemon did not answer properly ({exc})",
+        raise ArxelError(target, None, f"the daemon did not answer properly ({exc})",
                          "see its log: journalctl -u arxeld") from None
     finally:
         conn.close()
+
+
+def _decode(where: Path | Target, status: int, raw: bytes) -> Any:
     try:
         payload = json.loads(raw or b"null")
     except ValueError:
-        raise ArxelError(sock, None, f"the daemon's answer is not JSON (HTTP {resp.status})",
+        raise ArxelError(_target(where), None, f"the daemon's answer is not JSON (HTTP {status})",
                          "see its log: journalctl -u arxeld") from None
-    if resp.status >= 400:
-        message = payload.get("error", f"HTTP {resp.status}") if isinstance(payload, dict) else str(payload)
-        raise ArxelError(None, None, message, "see `arxelctl jobs`" if resp.status == 404 else None)
+    if status >= 400:
+        message = payload.get("error", f"HTTP {status}") if isinstance(payload, dict) else str(payload)
+        fix = {404: "see `arxelctl jobs`", 401: "pass the daemon's token: --token or $ARXELD_TOKEN"}.get(status)
+        raise ArxelError(None, None, message, fix)
     return payload
+
+
+def call(where: Path | Target, method: str, path: str, body: dict | None = None, upload: IO[bytes] | None = None,
+         timeout: float = 30.0) -> Any:
+    """One API call; a daemon that is not running, or refuses, is a clear ArxelError."""
+    return _decode(where, *_exchange(where, method, path, body, upload, timeout))
+
+
+def download(where: Path | Target, path: str, dest: Path, timeout: float = 30.0) -> None:
+    """Stream a raw download to ``dest`` (written beside it first, then renamed)."""
+    part = dest.with_name(dest.name + ".part")
+    with part.open("wb") as sink:
+        status, raw = _exchange(where, "GET", path, None, None, timeout, sink=sink)
+    if status != 200:
+        part.unlink(missing_ok=True)
+        _decode(where, status, raw)
+    part.replace(dest)
 
 
 def _upload_name(i: int, path: Path) -> str:
@@ -148,7 +204,7 @@ def bundle(file: Path, print_it: bool = True) -> IO[bytes]:
     return out
 
 
-def submit(sock: Path, file: Path, print_it: bool = True) -> dict:
+def submit(where: Path | Target, file: Path, print_it: bool = True) -> dict:
     """Upload ``file`` (a job or G-code) as a new job; return the job."""
     with bundle(file, print_it) as upload:
-        return call(sock, "POST", "/jobs", upload=upload)
+        return call(where, "POST", "/jobs", upload=upload, timeout=120.0)

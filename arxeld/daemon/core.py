@@ -33,7 +33,8 @@ from ..job import PlanLimits, load_job
 from ..profile import load_profile
 from ..serial_link import SerialLink, open_port
 from . import gcodefile, paths
-from .api import ApiServer, HttpError, Request, Route, ServerLimits, unix_listener
+from .api import ApiServer, HttpError, Request, Route, ServerLimits, tcp_listener, unix_listener
+from .config import DEFAULT_PATH, DaemonConfig, load_config, read_token
 from .sdnotify import Notifier
 from .store import JobStore
 
@@ -41,6 +42,8 @@ _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,120}$", re.ASCII)
 SUBMIT_JSON = "submit.json"  # an upload's own facts: {"name": str, "print": bool}
 JOB_YAML = "job.yaml"
 MAX_MEMBERS = 64
+LOG_TXT = "log.txt"  # a job's log, in its folder
+LOG_MAX = 1024 * 1024
 STALL_S = 30.0  # a print loop silent this long stops the watchdog pings: systemd restarts us
 
 
@@ -90,12 +93,20 @@ def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, m
 
 
 class Daemon:
-    def __init__(self, state_dir: Path, runtime_dir: Path, printer: str | None, profile: str,
-                 limits: PlanLimits = PlanLimits(), server_limits: ServerLimits = ServerLimits()):
+    def __init__(self, state_dir: Path, runtime_dir: Path, config: DaemonConfig = DaemonConfig()):
         os.umask(0o027)  # files 0640, folders 0750, under systemd or not
         state_dir.mkdir(parents=True, exist_ok=True)
         os.chmod(state_dir, 0o750)
         self._lock_file = self._take_lock(state_dir)  # before anything else is touched
+        self.profile = load_profile(config.profile, base_dir=Path.cwd(), key="profile")
+        self.token = read_token(config.token_file) if config.listen else None
+        self._tcp = None
+        if config.listen:
+            try:
+                self._tcp = tcp_listener(config.listen, ServerLimits.backlog)
+            except (OSError, ValueError) as exc:
+                raise ArxelError(None, "--listen", f"cannot listen on {config.listen}: {exc}",
+                                 "give HOST:PORT of this machine with a free port, e.g. 0.0.0.0:8750") from None
         self.state_dir = state_dir
         self.jobs_dir = state_dir / "jobs"
         self.spool_dir = state_dir / "spool"
@@ -106,10 +117,12 @@ class Daemon:
             runtime_dir.mkdir(mode=0o750, parents=True)
         self.socket = runtime_dir / "arxeld.sock"
         self.store = JobStore(state_dir / "arxeld.sqlite3")
-        self.printer = printer
-        self.profile = load_profile(profile, base_dir=Path.cwd(), key="--profile")
-        self.limits = limits
-        self.server_limits = server_limits
+        self.printer = config.printer
+        self.baud = config.baud or self.profile.firmware.baud
+        self.limits = PlanLimits(config.max_cells, config.max_leaves)
+        self.server_limits = ServerLimits(max_connections=config.max_connections,
+                                          header_timeout_s=config.request_timeout_s,
+                                          idle_timeout_s=config.request_timeout_s)
         self.notify = Notifier()
         self._plugins = self._registered_plugins()
         self._stop = threading.Event()
@@ -179,6 +192,7 @@ class Daemon:
                     staging.rename(d / "input")
 
             job_id = self.store.create(name, kind, autostart, state=state, prepare=place)
+            self._log(job_id, f"submitted: {name} ({kind}), {state}")
         except ArxelError as exc:
             raise HttpError(400, _public(str(exc), staging, self.state_dir)) from None
         finally:
@@ -252,9 +266,48 @@ class Daemon:
                 self._printing[1].cancel("cancelled through the API")
             elif self._planning and self._planning[0] == job_id:
                 self._planning[1].terminate()
-        self.store.set_state(job_id, "cancelled", "cancelled through the API",
+        self._set(job_id, "cancelled", "cancelled through the API",
                              only_from=("queued", "planning", "ready", "printing"))
         return self.store.get(job_id)
+
+    def _running_link(self, job_id: int) -> SerialLink:
+        self._get(job_id)
+        with self._lock:
+            printing = self._printing
+        if printing is None or printing[0] != job_id:
+            raise HttpError(409, f"job {job_id} is not printing")
+        return printing[1]
+
+    def pause(self, job_id: int) -> dict:
+        """Stop feeding at a line boundary, then park with the profile's ``gcode.pause`` lines."""
+        link = self._running_link(job_id)
+        link.pause()
+        for command in self.profile.gcode.pause.splitlines():
+            link.send_command(command)
+        self._log(job_id, "paused through the API")
+        return self.describe(self._get(job_id))
+
+    def resume(self, job_id: int) -> dict:
+        """Return with the profile's ``gcode.resume`` lines, then feed the job again."""
+        link = self._running_link(job_id)
+        for command in self.profile.gcode.resume.splitlines():
+            link.send_command(command)
+        link.resume()
+        self._log(job_id, "resumed through the API")
+        return self.describe(self._get(job_id))
+
+    def estop(self) -> dict:
+        """M112 out of band, then heaters off; the running job ends failed with that reason."""
+        with self._lock:
+            printing = self._printing
+        if printing is None:
+            raise HttpError(409, "nothing is printing; the printer's port is closed between jobs")
+        job_id, link, _ = printing
+        link.emergency_stop()
+        self._set(job_id, "failed", "emergency stop (M112) through the API; the heaters were commanded "
+                             "off and the firmware must be reset", only_from=("printing",))
+        self._log(job_id, "emergency stop (M112) through the API")
+        return self.status()
 
     def delete(self, job_id: int) -> dict:
         """Remove a finished job and every file of it."""
@@ -269,6 +322,46 @@ class Daemon:
                 self.job_dir(job_id).rename(trash)
         shutil.rmtree(trash, ignore_errors=True)
         return {"deleted": job_id}
+
+    def _log(self, job_id: int, text: str) -> None:
+        """One line in the job's log (``arxelctl logs ID``); it stops growing at LOG_MAX bytes."""
+        path = self.job_dir(job_id) / LOG_TXT
+        try:
+            size = path.stat().st_size if path.exists() else 0
+            if size < LOG_MAX:
+                stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())
+                line = f"{stamp} {text}\n" if size + len(text) < LOG_MAX else f"{stamp} (log full: later lines dropped)\n"
+                with path.open("a", encoding="utf-8", errors="replace") as f:
+                    f.write(line)
+        except OSError:
+            pass  # a job folder removed meanwhile; the log is not worth failing a job over
+
+    def _set(self, job_id: int, state: str, reason: str | None = None, only_from: tuple = ()) -> bool:
+        """Change a job's state and log the change."""
+        changed = self.store.set_state(job_id, state, reason, only_from=only_from)
+        if changed:
+            self._log(job_id, state + (f": {reason}" if reason else ""))
+        return changed
+
+    def artifacts(self, job_id: int) -> dict[str, Path]:
+        """A job's files by download name: its upload, what its plan wrote, its G-code."""
+        job, d = self._get(job_id), self.job_dir(job_id)
+        files = {p.name: p for folder in (d / "input", d / "out") if folder.is_dir() for p in sorted(folder.iterdir())
+                 if p.is_file()}
+        if job["kind"] == "gcode" and (d / PRINT_GCODE).is_file():
+            files[PRINT_GCODE] = d / PRINT_GCODE
+        return files
+
+    def artifact(self, job_id: int, name: str) -> Path:
+        path = self.artifacts(job_id).get(name)
+        if path is None:
+            raise HttpError(404, f"job {job_id} has no file {name!r}; see GET /jobs/{job_id}/artifacts")
+        return path
+
+    def log(self, job_id: int) -> dict:
+        self._get(job_id)
+        path = self.job_dir(job_id) / LOG_TXT
+        return {"id": job_id, "log": path.read_text(encoding="utf-8", errors="replace") if path.is_file() else ""}
 
     def _get(self, job_id: int) -> dict:
         job = self.store.get(job_id)
@@ -330,7 +423,7 @@ class Daemon:
         def body_then(fn):
             def handler(req: Request, params: dict) -> tuple[int, dict]:
                 req.json()  # these take no fields, but a malformed body is still refused
-                return 200, fn(params["id"])
+                return 200, fn(*params.values())
             return handler
 
         return [
@@ -341,6 +434,15 @@ class Daemon:
             Route("DELETE", "/jobs/{id}", lambda req, p: (200, self.delete(p["id"])), "remove a finished job"),
             Route("POST", "/jobs/{id}/start", body_then(self.start), "print a job"),
             Route("POST", "/jobs/{id}/cancel", body_then(self.cancel), "cancel a job"),
+            Route("POST", "/jobs/{id}/pause", body_then(self.pause), "pause a print at a line boundary"),
+            Route("POST", "/jobs/{id}/resume", body_then(self.resume), "resume a paused print"),
+            Route("POST", "/printer/estop", body_then(self.estop), "emergency stop (M112), heaters off"),
+            Route("GET", "/jobs/{id}/log", lambda req, p: (200, self.log(p["id"])), "a job's log"),
+            Route("GET", "/jobs/{id}/artifacts", lambda req, p: (200, {
+                name: path.stat().st_size for name, path in self.artifacts(p["id"]).items()}),
+                "a job's files and their sizes"),
+            Route("GET", "/jobs/{id}/artifacts/{name}", lambda req, p: (200, self.artifact(p["id"], p["name"])),
+                  "download one file of a job (raw bytes)"),
             Route("GET", "/status", lambda req, p: (200, self.status()), "the daemon and its printer"),
         ]
 
@@ -355,11 +457,11 @@ class Daemon:
                     self._planned(job_id, proc.exitcode, attempt)
             if self._planning is None and not self._stop.is_set():
                 job = self.store.next_in("queued", kind="plan")
-                if job is not None and self.store.set_state(job["id"], "planning", only_from=("queued",)):
+                if job is not None and self._set(job["id"], "planning", only_from=("queued",)):
                     self._start_plan(job["id"])
             if self._printing is None and self.printer and not self._stop.is_set():
                 job = self.store.next_in("ready", autostart_only=True)
-                if job is not None and self.store.set_state(job["id"], "printing", only_from=("ready",)):
+                if job is not None and self._set(job["id"], "printing", only_from=("ready",)):
                     self._start_print(job)
 
     def _start_plan(self, job_id: int) -> None:
@@ -380,7 +482,7 @@ class Daemon:
             if exitcode != 0:
                 err = attempt / ERROR_TXT
                 reason = err.read_text().strip() if err.is_file() else f"the planner exited with code {exitcode}"
-                self.store.set_state(job_id, "failed", reason, only_from=("planning",))
+                self._set(job_id, "failed", reason, only_from=("planning",))
                 return
             if (attempt / PRINT_GCODE).is_file():
                 gcodefile.check(attempt / PRINT_GCODE, self.profile.firmware.max_cmd_size, PRINT_GCODE)
@@ -390,22 +492,23 @@ class Daemon:
             attempt.rename(out)
             shutil.rmtree(old, ignore_errors=True)
             if (out / PRINT_GCODE).is_file():
-                self.store.set_state(job_id, "ready", only_from=("planning",))
+                self._set(job_id, "ready", only_from=("planning",))
             else:
-                self.store.set_state(job_id, "done", "planned; no toolpath plugin produced G-code, so there is "
+                self._set(job_id, "done", "planned; no toolpath plugin produced G-code, so there is "
                                      "nothing to print", only_from=("planning",))
         except ArxelError as exc:
-            self.store.set_state(job_id, "failed", str(exc), only_from=("planning",))
+            self._set(job_id, "failed", str(exc), only_from=("planning",))
         finally:
             shutil.rmtree(attempt, ignore_errors=True)
 
     def _start_print(self, job: dict) -> None:
         try:
-            port = open_port(self.printer, self.profile.firmware.baud)
+            port = open_port(self.printer, self.baud)
         except ArxelError as exc:
-            self.store.set_state(job["id"], "failed", str(exc), only_from=("printing",))
+            self._set(job["id"], "failed", str(exc), only_from=("printing",))
             return
-        link = SerialLink(port, LinkSettings(rx_buffer_bytes=self.profile.firmware.rx_buffer_bytes))
+        link = SerialLink(port, LinkSettings(rx_buffer_bytes=self.profile.firmware.rx_buffer_bytes),
+                          log=lambda text: self._log(job["id"], text))
         thread = threading.Thread(target=self._print, args=(job, link), name=f"print-{job['id']}", daemon=True)
         self._printing = (job["id"], link, thread)
         thread.start()
@@ -427,21 +530,21 @@ class Daemon:
 
             result = link.run_job(gcodefile.file_commands(gcode), on_progress=on_progress, total=total)
             if result.finished:
-                self.store.set_state(job_id, "done", only_from=("printing",))
+                self._set(job_id, "done", only_from=("printing",))
             elif self._stop.is_set():
-                self.store.set_state(job_id, "interrupted", "the daemon was stopped during the print; no further "
+                self._set(job_id, "interrupted", "the daemon was stopped during the print; no further "
                                      "lines were sent and the heaters were commanded off", only_from=("printing",))
             elif not link.cancelled:
-                self.store.set_state(job_id, "failed", result.reason, only_from=("printing",))
+                self._set(job_id, "failed", result.reason, only_from=("printing",))
         except Exception as exc:  # a bug must not leave the printer taken and the job 'printing'
             traceback.print_exc(file=sys.stderr)
-            self.store.set_state(job_id, "failed", f"internal error while printing: {exc}", only_from=("printing",))
+            self._set(job_id, "failed", f"internal error while printing: {exc}", only_from=("printing",))
         finally:
             try:
                 link.port.close()
             except Exception:
                 pass
-            self.store.set_state(job_id, "failed", "the print ended without a result", only_from=("printing",))
+            self._set(job_id, "failed", "the print ended without a result", only_from=("printing",))
             with self._lock:
                 self._printing = None
                 self._progress = {}
@@ -457,7 +560,8 @@ class Daemon:
         interrupted = self.store.recover()
         self.socket.unlink(missing_ok=True)  # ours: the state lock says no other daemon runs here
         listener = unix_listener(self.socket, self.server_limits.backlog)
-        server = ApiServer(listener, self.routes(), self.spool_dir, self.server_limits)
+        listeners = [(listener, None)] + ([(self._tcp, self.token)] if self._tcp else [])
+        server = ApiServer(listeners, self.routes(), self.spool_dir, self.server_limits)
         api = threading.Thread(target=server.serve_forever, name="api", daemon=True)
         api.start()
         self._heartbeat = time.monotonic()
@@ -474,7 +578,8 @@ class Daemon:
             self._shutdown()
             server.shutdown()
             api.join(timeout=5)
-            listener.close()
+            for sock, _ in listeners:
+                sock.close()
             self.socket.unlink(missing_ok=True)
             self.store.close()
 
@@ -490,7 +595,7 @@ class Daemon:
             job_id, proc, attempt = planning
             proc.terminate()
             proc.join(timeout=5)
-            self.store.set_state(job_id, "queued", only_from=("planning",))
+            self._set(job_id, "queued", only_from=("planning",))
             shutil.rmtree(attempt, ignore_errors=True)
 
     def stop(self) -> None:
@@ -498,35 +603,49 @@ class Daemon:
 
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-_DEFAULT_LIMITS = PlanLimits()
 
 
 @app.command()
-def main_command(printer: str = typer.Option(None, "--printer", envvar="ARXELD_PRINTER",
+def main_command(config_file: Path = typer.Option(None, "--config", help=f"settings in YAML [default: {DEFAULT_PATH} "
+                                                  "if it exists]; flags override it"),
+                 printer: str = typer.Option(None, "--printer", envvar="ARXELD_PRINTER",
                                              help="serial device or pyserial URL of the printer"),
-                 profile: str = typer.Option("generic-marlin-delta", "--profile", envvar="ARXELD_PROFILE"),
+                 baud: int = typer.Option(None, "--baud", min=1, help="[default: the profile's firmware.baud]"),
+                 profile: str = typer.Option(None, "--profile", envvar="ARXELD_PROFILE",
+                                             help="printer profile [default: generic-marlin-delta]"),
                  state_dir: Path = typer.Option(None, "--state-dir", help="[default: $STATE_DIRECTORY or XDG state]"),
                  runtime_dir: Path = typer.Option(None, "--runtime-dir",
                                                   help="[default: $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/arxeld, "
                                                        "else run/ in the state directory]"),
-                 max_cells: int = typer.Option(_DEFAULT_LIMITS.max_cells, "--max-cells", min=1,
-                                               help="largest base grid a plan may allocate (nx·ny·nz)"),
-                 max_leaves: int = typer.Option(_DEFAULT_LIMITS.max_leaves, "--max-leaves", min=1,
-                                                help="most arxels a plan may have after subdivision"),
-                 max_connections: int = typer.Option(ServerLimits.max_connections, "--max-connections", min=1,
-                                                     help="open API connections; at the cap the oldest idle one is closed"),
-                 request_timeout: float = typer.Option(ServerLimits.header_timeout_s, "--request-timeout", min=0.1,
-                                                       help="seconds a client has to send a request's head "
-                                                            "(and to keep its body moving)")) -> None:
+                 listen: str = typer.Option(None, "--listen", help="HOST:PORT: also serve the API over TCP, "
+                                            "to clients that send the token"),
+                 token_file: Path = typer.Option(None, "--token-file", help="the TCP listener's token (mode 0600)"),
+                 max_cells: int = typer.Option(None, "--max-cells", min=1,
+                                               help=f"largest base grid a plan may allocate, nx·ny·nz "
+                                                    f"[default: {PlanLimits.max_cells}]"),
+                 max_leaves: int = typer.Option(None, "--max-leaves", min=1,
+                                                help=f"most arxels a plan may have after subdivision "
+                                                     f"[default: {PlanLimits.max_leaves}]"),
+                 max_connections: int = typer.Option(None, "--max-connections", min=1,
+                                                     help="open API connections; at the cap the oldest idle one is "
+                                                          f"closed [default: {ServerLimits.max_connections}]"),
+                 request_timeout: float = typer.Option(None, "--request-timeout", min=0.1,
+                                                       help="seconds a client has to send a request's head (and to "
+                                                            "keep its body moving) "
+                                                            f"[default: {ServerLimits.header_timeout_s}]")) -> None:
     """Run the arxeld host daemon: job queue, planner and printer link, API on a Unix socket."""
-    state = state_dir or paths.state_dir()
-    runtime = runtime_dir or paths.runtime_dir(state)
-    server_limits = ServerLimits(max_connections=max_connections, header_timeout_s=request_timeout,
-                                 idle_timeout_s=request_timeout)
+    flags = {"printer": printer, "baud": baud, "profile": profile, "state_dir": state_dir, "runtime_dir": runtime_dir,
+             "listen": listen, "token_file": token_file, "max_cells": max_cells, "max_leaves": max_leaves,
+             "max_connections": max_connections, "request_timeout_s": request_timeout}
     try:
-        daemon = Daemon(state, runtime, printer, profile, PlanLimits(max_cells, max_leaves), server_limits)
+        base = load_config(config_file)
+        config = base.model_copy(update={k: v for k, v in flags.items() if v is not None})
+        if config.listen and not config.token_file:
+            raise ArxelError(None, "--listen", "a TCP listener needs a token", "pass --token-file PATH")
+        state = config.state_dir or paths.state_dir()
+        daemon = Daemon(state, config.runtime_dir or paths.runtime_dir(state), config)
     except ArxelError as exc:
-        typer.echo(f"error: {exc}", err=True)
+        typer.echo("\n".join(f"error: {line}" for line in str(exc).splitlines()), err=True)
         raise typer.Exit(2) from None
     except OSError as exc:
         typer.echo(f"error: {exc.filename}: {exc.strerror} (fix: give --state-dir and --runtime-dir "
@@ -534,7 +653,7 @@ def main_command(printer: str = typer.Option(None, "--printer", envvar="ARXELD_P
         raise typer.Exit(2) from None
     signal.signal(signal.SIGTERM, lambda *_: daemon.stop())
     signal.signal(signal.SIGINT, lambda *_: daemon.stop())
-    typer.echo(f"arxeld: listening on {daemon.socket}", err=True)
+    typer.echo(f"arxeld: listening on {daemon.socket}" + (f" and {config.listen}" if config.listen else ""), err=True)
     daemon.serve()
 
 
