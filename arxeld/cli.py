@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import signal
 import sys
-import time
 from pathlib import Path
 
 import typer
@@ -18,6 +17,7 @@ from .errors import ArxelError, RunFailed
 from .job import load_job
 from .pluginmanager import describe, make_plugin_manager
 from .profile import builtin_names, load_profile
+from .daemon.ctl import register as register_daemon_commands
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False,
                   help="arxeld client: plan arxel grids, inspect plugins and profiles, stream G-code.")
@@ -114,79 +114,9 @@ def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
                         "commanded off where the port still worked")
 
 
-def _socket_option() -> Path:
-    return typer.Option(None, "--socket", help="the daemon's API socket [default: $ARXELD_SOCKET or the runtime dir]")
-
-
-@app.command()
-def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
-           print_it: bool = typer.Option(True, "--print/--no-print", help="print it once it is ready and the printer is free"),
-           wait: bool = typer.Option(False, "--wait", help="wait until the job ends and print its state"),
-           socket: Path = _socket_option()) -> None:
-    """Send a job to the arxeld daemon."""
-    from .daemon import client, paths
-    from .facts import FINAL_STATES as FINAL
-
-    sock = socket or paths.socket_path()
-    job = client.submit(sock, file, print_it)
-    out.print(f"job {job['id']} {job['state']}: {job['name']}", highlight=False)
-    while wait and job["state"] not in FINAL:
-        time.sleep(0.5)
-        job = client.call(sock, "GET", f"/jobs/{job['id']}")
-    if wait:
-        out.print(f"job {job['id']} {job['state']}" + (f": {job['reason']}" if job.get("reason") else ""), highlight=False)
-        if job["state"] != "done":
-            raise typer.Exit(1)
-
-
-@app.command()
-def jobs(socket: Path = _socket_option()) -> None:
-    """List the daemon's jobs."""
-    from .daemon import client, paths
-
-    table = Table("id", "state", "name", "progress", "reason")
-    for job in client.call(socket or paths.socket_path(), "GET", "/jobs"):
-        table.add_row(str(job["id"]), job["state"], job["name"], _progress_text(job.get("progress")),
-                      job.get("reason") or "")
-    out.print(table)
-
-
-def _progress_text(progress: dict | None) -> str:
-    """``1200/5000 lines, ETA 3m20s`` (lines the firmware acknowledged) for a running print, else nothing."""
-    if not progress:
-        return ""
-    text = f"{progress['lines_acknowledged']}/{progress['lines_total']} lines"
-    if progress.get("paused"):
-        text += ", paused"
-    eta = progress.get("eta_s")
-    return text + (f", ETA {int(eta // 60)}m{int(eta % 60):02d}s" if eta is not None else "")
-
-
-@app.command()
-def rm(job_id: int, socket: Path = _socket_option()) -> None:
-    """Remove a finished job and its files from the daemon."""
-    from .daemon import client, paths
-
-    client.call(socket or paths.socket_path(), "DELETE", f"/jobs/{job_id}")
-    out.print(f"job {job_id} removed", highlight=False)
-
-
-@app.command()
-def start(job_id: int, socket: Path = _socket_option()) -> None:
-    """Print a job that was submitted with --no-print or survived a restart."""
-    from .daemon import client, paths
-
-    job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/start", {})
-    out.print(f"job {job['id']} {job['state']}: prints when the printer is free", highlight=False)
-
-
-@app.command()
-def cancel(job_id: int, socket: Path = _socket_option()) -> None:
-    """Cancel a job: a running print stops and its heaters are turned off."""
-    from .daemon import client, paths
-
-    job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/cancel", {})
-    out.print(f"job {job['id']} {job['state']}", highlight=False)
+# The daemon's client commands (submit, jobs, status, start, cancel, pause, resume, estop, rm,
+# logs, artifacts) live beside the client.
+register_daemon_commands(app, out, err)
 
 
 @profiles_app.command("list")

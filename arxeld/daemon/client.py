@@ -24,7 +24,7 @@ from typing import IO, Any
 import yaml
 
 from ..errors import ArxelError
-from ..facts import PRINT_GCODE
+from ..facts import PRINT_GCODE, REPORT_JSON
 from ..job import load_job
 from ..profile import builtin_names
 
@@ -168,8 +168,9 @@ def _add(tar: tarfile.TarFile, name: str, data: bytes | None = None, path: Path 
         tar.addfile(info, io.BytesIO(data))
 
 
-def bundle(file: Path, print_it: bool = True) -> IO[bytes]:
-    """The upload for ``file``: a G-code file as is, or a job with every file it names.
+def bundle(file: Path, print_it: bool = True, name: str | None = None, report: Path | None = None) -> IO[bytes]:
+    """The upload for ``file``: a G-code file as is (with the ``report`` of its plan, if
+    planned here), or a job with every file it names.
 
     Paths in the job are rewritten to the names of the uploaded copies, so that the daemon
     never sees, let alone opens, a path on the client.
@@ -179,8 +180,10 @@ def bundle(file: Path, print_it: bool = True) -> IO[bytes]:
         if file.suffix.lower() in GCODE_SUFFIXES:
             if not file.is_file():
                 raise ArxelError(file, None, "file not found", "check the path of the G-code file")
-            _add(tar, "submit.json", json.dumps({"name": file.name, "print": print_it}).encode())
+            _add(tar, "submit.json", json.dumps({"name": name or file.name, "print": print_it}).encode())
             _add(tar, PRINT_GCODE, path=file)
+            if report is not None:
+                _add(tar, REPORT_JSON, path=report)
             return out
         loaded = load_job(file)  # every problem is reported here, before anything is sent
         data = yaml.safe_load(file.read_text(encoding="utf-8"))

@@ -44,6 +44,7 @@ JOB_YAML = "job.yaml"
 MAX_MEMBERS = 64
 LOG_TXT = "log.txt"  # a job's log, in its folder
 LOG_MAX = 1024 * 1024
+PLAN_PROGRESS = ".progress.json"  # the planner's stage, in its attempt folder while it runs
 STALL_S = 30.0  # a print loop silent this long stops the watchdog pings: systemd restarts us
 
 
@@ -84,9 +85,20 @@ def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, m
     from ..pluginmanager import make_plugin_manager
 
     upload, out = Path(job_file).parent, Path(out_dir)
+    last = [0.0]
+
+    def progress(stage: str, done: float, steps: int) -> None:
+        """For ``arxelctl submit --follow``: the stage, at most 5 times a second, replaced atomically."""
+        if time.monotonic() - last[0] >= 0.2:
+            last[0] = time.monotonic()
+            tmp = out / (PLAN_PROGRESS + ".tmp")
+            tmp.write_text(json.dumps({"stage": stage, "done": done, "steps": steps}))
+            tmp.replace(out / PLAN_PROGRESS)
+
     try:
         job = load_job(job_file, limits=PlanLimits(max_cells, max_leaves), confine_to=upload)
-        run(job, make_plugin_manager(), out)
+        run(job, make_plugin_manager(), out, progress=progress)
+        (out / PLAN_PROGRESS).unlink(missing_ok=True)
     except ArxelError as exc:
         (out / ERROR_TXT).write_text(_public(str(exc), upload, out) + "\n")
         raise SystemExit(2) from None
@@ -173,8 +185,11 @@ class Daemon:
             if (JOB_YAML in names) == (PRINT_GCODE in names):
                 raise HttpError(400, f"an upload holds either {JOB_YAML} (and the files it names) or {PRINT_GCODE}")
             if PRINT_GCODE in names:
-                if names != {PRINT_GCODE}:
-                    raise HttpError(400, f"a G-code upload holds only {PRINT_GCODE}")
+                if names - {PRINT_GCODE, REPORT_JSON}:
+                    raise HttpError(400, f"a G-code upload holds only {PRINT_GCODE} (and the {REPORT_JSON} "
+                                    "of its plan)")
+                if REPORT_JSON in names:
+                    self._check_report(staging / REPORT_JSON)
                 gcodefile.check(staging / PRINT_GCODE, self.profile.firmware.max_cmd_size, name)
                 kind, state = "gcode", "ready"
             else:
@@ -188,6 +203,9 @@ class Daemon:
                 d.mkdir()
                 if kind == "gcode":
                     (staging / PRINT_GCODE).rename(d / PRINT_GCODE)
+                    if REPORT_JSON in names:
+                        (d / "out").mkdir()
+                        (staging / REPORT_JSON).rename(d / "out" / REPORT_JSON)
                 else:
                     staging.rename(d / "input")
 
@@ -238,6 +256,22 @@ class Daemon:
         if not isinstance(name, str) or not name.isprintable() or not 0 < len(name) <= 200:
             raise HttpError(400, f'{SUBMIT_JSON}: "name" must be printable text of 1 to 200 characters')
         return {"name": name, "print": meta.get("print", True)}, names
+
+    @staticmethod
+    def _check_report(path: Path) -> None:
+        """A report planned elsewhere is shown back to clients: it must be a JSON object, and small."""
+        if path.stat().st_size > 16 * 1024 * 1024:
+            raise HttpError(400, f"{REPORT_JSON} is larger than 16 MiB")
+        try:
+            report = json.loads(path.read_bytes().decode("utf-8"), parse_constant=lambda c: None)
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise HttpError(400, f"{REPORT_JSON} is not UTF-8 JSON: {exc}") from None
+        if not isinstance(report, dict):
+            raise HttpError(400, f"{REPORT_JSON} must be a JSON object")
+        estimate = report.get("estimate", {})
+        seconds = estimate.get("print_s") if isinstance(estimate, dict) else None
+        if seconds is not None and not (isinstance(seconds, (int, float)) and 0 <= seconds < 1e9):
+            raise HttpError(400, f"{REPORT_JSON}: estimate.print_s must be a number of seconds")
 
     def _check_job(self, staging: Path, name: str) -> None:
         """Validate an uploaded job as the planner will load it; ``stages:`` names registered plugins only."""
@@ -378,6 +412,13 @@ class Daemon:
         progress = self.progress()
         if progress and progress["job"] == job["id"]:
             out["progress"] = progress
+        with self._lock:
+            planning = self._planning
+        if planning is not None and planning[0] == job["id"]:
+            try:
+                out["plan_progress"] = json.loads((planning[2] / PLAN_PROGRESS).read_text())
+            except (OSError, ValueError):
+                pass  # not written yet
         return out
 
     def progress(self) -> dict | None:

@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from ..facts import FINAL_STATES as FINAL
 from ..facts import JOB_STATES as STATES
 
 _SCHEMA = """
