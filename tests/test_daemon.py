@@ -2,6 +2,7 @@
 pty to the mock printer, and kill -9."""
 
 import concurrent.futures
+import http.client as http_client
 import io
 import json
 import os
@@ -17,11 +18,12 @@ import tempfile
 import time
 
 import pytest
+import yaml
 
 from arxeld.daemon import client
 from arxeld.errors import ArxelError
 
-from conftest import EXAMPLES, run_cli
+from conftest import EXAMPLES, ROOT, run_cli
 
 from arxeld.facts import FINAL_STATES as FINAL
 
@@ -637,3 +639,185 @@ def test_client_waits_for_a_full_backlog_instead_of_failing(daemon):
         d.proc.send_signal(signal.SIGCONT)
         for s in queued:
             s.close()
+
+
+# --- driving a print (issue 9) -------------------------------------------------------------
+
+def start_mock(tmp_path, settings, name="mock.txt"):
+    log = tmp_path / name
+    proc = subprocess.Popen([sys.executable, "-m", "arxeld.mock.cli", "--pty", "--log", str(log), settings],
+                            stdout=subprocess.PIPE, text=True)
+    return proc, proc.stdout.readline().strip(), log
+
+
+def moves(n):
+    return "".join(f"G1 X{i % 2 * 20} F1200\n" for i in range(n))  # 1 s each at speedup 1
+
+
+def test_status_pause_park_resume_and_every_line_once(tmp_path, daemon):
+    profile = tmp_path / "parking.yaml"
+    base = yaml.safe_load((ROOT / "profiles" / "generic-marlin-delta.yaml").read_text())
+    base["gcode"] = dict(base.get("gcode") or {}, pause="G91\nG1 Z10 F6000\nG90", resume="G91\nG1 Z-10 F6000\nG90")
+    profile.write_text(yaml.safe_dump(base))
+    mock, tty, log = start_mock(tmp_path, "speedup=20")
+    try:
+        d = daemon(printer=tty, extra=["--profile", str(profile)])
+        gcode = tmp_path / "job.gcode"
+        gcode.write_text("M104 S205\nM140 S55\n" + moves(100))
+        job = d.submit(gcode)
+        d.wait(job["id"], states=("printing",))
+        poll(lambda: d.api("GET", "/status")["link"].get("temperatures", {}).get("hotend", {}).get("target") == 205,
+             "the hotend target shows in the status")
+        st = d.api("GET", "/status")
+        assert st["link"]["state"] == "printing" and "Marlin" in st["link"]["firmware"]["name"]
+        assert st["link"]["temperatures"]["bed"]["target"] == 55 and st["progress"]["lines_total"] == 102
+        text = run_cli("status", "--socket", d.sock).stdout
+        assert "hotend:" in text and "/ 205.0 °C" in text and f"printing job {job['id']}" in text
+        assert run_cli("pause", job["id"], "--socket", d.sock).returncode == 0
+        poll(lambda: "G1 Z10 F6000" in log.read_text().splitlines(), "the printer parked")
+        p = d.api("GET", f"/jobs/{job['id']}")["progress"]
+        assert p["paused"] and p["lines_acknowledged"] < 102
+        job_moves = lambda: [c for c in log.read_text().splitlines() if c.endswith("F1200")]  # noqa: E731
+        held = len(job_moves())
+        time.sleep(0.5)  # ten moves' worth: a paused printer runs none (the claim under test is that nothing happens)
+        assert len(job_moves()) == held
+        assert run_cli("resume", job["id"], "--socket", d.sock).returncode == 0
+        assert d.wait(job["id"])["state"] == "done"
+        executed = log.read_text().splitlines()
+        assert job_moves() == moves(100).splitlines()  # every line exactly once, in order
+        park, back = executed.index("G1 Z10 F6000"), executed.index("G1 Z-10 F6000")
+        assert park < back and len([c for c in executed[park:back] if c.endswith("F1200")]) == 0
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
+
+
+def test_estop_sends_m112_and_fails_the_job(tmp_path, daemon):
+    mock, tty, log = start_mock(tmp_path, "speedup=5&emergency_parser=1")
+    try:
+        d = daemon(printer=tty)
+        gcode = tmp_path / "job.gcode"
+        gcode.write_text(moves(500))
+        job = d.submit(gcode)
+        d.wait(job["id"], states=("printing",))
+        result = run_cli("estop", "--socket", d.sock)
+        assert result.returncode == 0 and "M112" in result.stdout, result.stderr
+        ended = d.wait(job["id"])
+        assert ended["state"] == "failed" and "emergency stop" in ended["reason"]
+        # With its emergency parser the mock halts as the M112 bytes arrive (M112 does not enter
+        # its log of executed commands), so the log stops growing: four moves' worth shows that.
+        ran = len(log.read_text().splitlines())
+        time.sleep(0.8)
+        assert len(log.read_text().splitlines()) == ran and ran < 100
+        assert "emergency stop" in run_cli("logs", job["id"], "--socket", d.sock).stdout
+        with pytest.raises(ArxelError, match="nothing is printing"):
+            d.api("POST", "/printer/estop", {})
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def http(port, method, path, headers=None, body=None):
+    conn = http_client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        conn.request(method, path, body=body, headers=headers or {})
+        resp = conn.getresponse()
+        return resp.status, json.loads(resp.read())
+    finally:
+        conn.close()
+
+
+def test_tcp_listener_needs_the_token(tmp_path, daemon):
+    token = "t0ken-" + "x" * 26
+    token_file = tmp_path / "token"
+    token_file.write_text(token + "\n")
+    token_file.chmod(0o644)
+    port = free_port()
+    refused = subprocess.run(Daemon(tmp_path, extra=["--listen", f"127.0.0.1:{port}", "--token-file",
+                                                     str(token_file)]).args(), capture_output=True, text=True)
+    assert refused.returncode == 2 and "others can read" in refused.stderr and "chmod 0600" in refused.stderr
+    token_file.chmod(0o600)
+    d = daemon(extra=["--listen", f"127.0.0.1:{port}", "--token-file", str(token_file)])
+    gcode = tmp_path / "a.gcode"
+    gcode.write_text("G28\n")
+    d.submit(gcode, print_it=False)
+    upload = client.bundle(gcode, print_it=False).read()
+    for headers in ({}, {"X-Api-Key": "wrong"}, {"Authorization": "Bearer " + token[:-1]}, {"Authorization": token}):
+        assert http(port, "GET", "/jobs", headers)[0] == 401
+        status, body = http(port, "POST", "/jobs", headers | {"Content-Type": "application/x-tar"}, upload)
+        assert status == 401 and "token" in body["error"]
+        assert http(port, "POST", "/jobs/1/cancel", headers, b"{}")[0] == 401
+    assert http(port, "GET", "/jobs", {"X-Api-Key": token})[1][0]["state"] == "ready"  # not cancelled
+    assert len(http(port, "GET", "/jobs", {"Authorization": f"Bearer {token}"})[1]) == 1  # nothing added
+    result = run_cli("submit", gcode, "--no-print", "--url", f"http://127.0.0.1:{port}", "--token", token, "--json")
+    assert result.returncode == 0 and json.loads(result.stdout)["id"] == 2, result.stderr
+    result = run_cli("jobs", "--url", f"http://127.0.0.1:{port}", "--token", "nope")
+    assert result.returncode == 2 and "--token" in result.stderr and "Traceback" not in result.stderr
+    assert len(d.api("GET", "/jobs")) == 2  # the Unix socket needs no token
+
+
+def test_follow_exit_codes_for_done_failed_and_ctrl_c(tmp_path, daemon):
+    mock, tty, log = start_mock(tmp_path, "speedup=5")
+    try:
+        d = daemon(printer=tty)
+        quick, slow = tmp_path / "quick.gcode", tmp_path / "slow.gcode"
+        quick.write_text("M117 hello\n")
+        slow.write_text(moves(500))
+        assert run_cli("submit", quick, "--follow", "--socket", d.sock).returncode == 0
+        follow = subprocess.Popen([sys.executable, "-m", "arxeld.cli", "submit", str(slow), "--follow",
+                                   "--socket", str(d.sock)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        poll(lambda: any(j["state"] == "printing" for j in d.api("GET", "/jobs")), "the followed job prints")
+        follow.send_signal(signal.SIGINT)
+        assert follow.wait(timeout=20) == 130
+        assert d.api("GET", "/jobs")[-1]["state"] == "cancelled"
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)
+    no_printer = Daemon(tmp_path / "b", printer="/dev/ttyNOPE4")
+    (tmp_path / "b").mkdir()
+    no_printer.start()
+    try:
+        assert run_cli("submit", quick, "--follow", "--socket", no_printer.sock).returncode == 1
+    finally:
+        no_printer.stop()
+
+
+def test_artifacts_download_byte_identical_and_logs(daemon, tmp_path):
+    d = daemon()
+    job = d.submit(EXAMPLES / "ulna" / "job.yaml")
+    assert d.wait(job["id"])["state"] == "done"
+    result = run_cli("artifacts", job["id"], "--out", tmp_path / "dl", "--socket", d.sock, "--json")
+    assert result.returncode == 0, result.stderr
+    files = json.loads(result.stdout)
+    assert set(files) == {"job.yaml", "f0-ulna.stl", "grid.json", "report.json"}
+    folder = d.state / "jobs" / str(job["id"])
+    for name in files:
+        mine = (tmp_path / "dl" / name).read_bytes()
+        assert mine == ((folder / "out" / name) if (folder / "out" / name).exists() else folder / "input" / name) \
+            .read_bytes() and len(mine) == files[name]
+    assert (tmp_path / "dl" / "f0-ulna.stl").read_bytes() == (EXAMPLES / "meshes" / "ulna.stl").read_bytes()
+    with pytest.raises(ArxelError, match="has no file"):
+        d.api("GET", f"/jobs/{job['id']}/artifacts/arxeld.sqlite3")
+    log = run_cli("logs", job["id"], "--socket", d.sock).stdout
+    assert "submitted" in log and "planning" in log and "done: planned" in log
+    listed = json.loads(run_cli("jobs", "--json", "--socket", d.sock).stdout)
+    assert [j["state"] for j in listed] == ["done"]
+
+
+def test_config_file_is_validated_and_flags_override_it(tmp_path, daemon):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("printer: /dev/ttyNOPE3\nmax_cels: 10\n")
+    result = subprocess.run(Daemon(tmp_path, extra=["--config", str(bad)]).args(), capture_output=True, text=True)
+    assert result.returncode == 2 and "max_cels: unknown key (fix: did you mean 'max_cells'?)" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+    good = tmp_path / "arxeld.yaml"
+    good.write_text("printer: /dev/ttyNOPE3\nprofile: anycubic-kossel\nmax_connections: 8\n")
+    d = daemon(extra=["--config", str(good), "--profile", "generic-marlin-delta"])
+    st = d.api("GET", "/status")
+    assert st["printer"] == "/dev/ttyNOPE3" and st["profile"] == "generic-marlin-delta"
