@@ -821,3 +821,42 @@ def test_config_file_is_validated_and_flags_override_it(tmp_path, daemon):
     d = daemon(extra=["--config", str(good), "--profile", "generic-marlin-delta"])
     st = d.api("GET", "/status")
     assert st["printer"] == "/dev/ttyNOPE3" and st["profile"] == "generic-marlin-delta"
+
+
+def test_openapi_describes_every_served_route_and_its_examples_validate(daemon, tmp_path):
+    import jsonschema
+    from unittest import mock
+
+    from arxeld.daemon.core import Daemon as DaemonCore
+
+    d = daemon()
+    doc = d.api("GET", "/openapi.json")
+    served = {(r.method.lower(), r.template) for r in DaemonCore.routes(mock.Mock())}  # the table, not a daemon
+    described = {(m, path) for path, ops in doc["paths"].items() for m in ops}
+    assert served == described
+    schemas = doc["components"]["schemas"]
+
+    def check(instance, schema):
+        jsonschema.validate(instance, schemas[schema["$ref"].rsplit("/", 1)[1]])
+
+    examples = 0
+    for path, ops in doc["paths"].items():
+        for op in ops.values():
+            for answer in op["responses"].values():
+                content = answer["content"].get("application/json", {})
+                if "example" in content:
+                    check(content["example"], content["schema"])
+                    examples += 1
+    assert examples >= 10
+    # The live answers keep the promise too.
+    gcode = tmp_path / "a.gcode"
+    gcode.write_text("G28\n")
+    job = d.submit(gcode, print_it=False)
+    check(job, {"$ref": "#/components/schemas/Job"})
+    check(d.api("GET", "/jobs"), {"$ref": "#/components/schemas/JobList"})
+    check(d.api("GET", "/status"), {"$ref": "#/components/schemas/Status"})
+    check(d.api("GET", f"/jobs/{job['id']}/artifacts"), {"$ref": "#/components/schemas/Artifacts"})
+    check(d.api("POST", f"/jobs/{job['id']}/cancel", {}), {"$ref": "#/components/schemas/Job"})
+    check(d.api("DELETE", f"/jobs/{job['id']}"), {"$ref": "#/components/schemas/Deleted"})
+    code, _, body = raw_request(d.sock, b"GET /nope HTTP/1.1\r\n\r\n")
+    check(body, {"$ref": "#/components/schemas/Error"})

@@ -32,7 +32,7 @@ from ..gcode.protocol import LinkSettings
 from ..job import PlanLimits, load_job
 from ..profile import load_profile
 from ..serial_link import SerialLink, open_port
-from . import gcodefile, paths
+from . import gcodefile, openapi, paths
 from .api import ApiServer, HttpError, Request, Route, ServerLimits, tcp_listener, unix_listener
 from .config import DEFAULT_PATH, DaemonConfig, load_config, read_token
 from .sdnotify import Notifier
@@ -460,7 +460,7 @@ class Daemon:
                 "progress": self.progress()}
 
     def routes(self) -> list[Route]:
-        """The API: every endpoint the daemon serves (``GET /openapi.json`` would describe these)."""
+        """The API: every endpoint the daemon serves (``openapi.OPERATIONS`` describes each)."""
         def body_then(fn):
             def handler(req: Request, params: dict) -> tuple[int, dict]:
                 req.json()  # these take no fields, but a malformed body is still refused
@@ -485,6 +485,7 @@ class Daemon:
             Route("GET", "/jobs/{id}/artifacts/{name}", lambda req, p: (200, self.artifact(p["id"], p["name"])),
                   "download one file of a job (raw bytes)"),
             Route("GET", "/status", lambda req, p: (200, self.status()), "the daemon and its printer"),
+            Route("GET", "/openapi.json", lambda req, p: (200, openapi.document()), "this API, described"),
         ]
 
     # -- the scheduler -----------------------------------------------------------------------
