@@ -860,3 +860,10 @@ def test_openapi_describes_every_served_route_and_its_examples_validate(daemon, 
     check(d.api("DELETE", f"/jobs/{job['id']}"), {"$ref": "#/components/schemas/Deleted"})
     code, _, body = raw_request(d.sock, b"GET /nope HTTP/1.1\r\n\r\n")
     check(body, {"$ref": "#/components/schemas/Error"})
+
+
+def test_shipped_config_example_is_valid():
+    from arxeld.daemon.config import load_config
+
+    config = load_config(ROOT / "systemd" / "arxeld.yaml.example")
+    assert config.printer == "/dev/ttyACM0" and config.max_connections == 256 and config.listen is None
