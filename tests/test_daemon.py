@@ -867,3 +867,10 @@ def test_shipped_config_example_is_valid():
 
     config = load_config(ROOT / "systemd" / "arxeld.yaml.example")
     assert config.printer == "/dev/ttyACM0" and config.max_connections == 256 and config.listen is None
+
+
+def test_plan_local_without_a_toolpath_refuses_before_uploading(daemon):
+    d = daemon()
+    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--socket", d.sock)
+    assert result.returncode == 2 and "produced no G-code" in result.stderr and "Traceback" not in result.stderr
+    assert d.api("GET", "/jobs") == []

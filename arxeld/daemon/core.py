@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import functools
 import json
 import multiprocessing
 import os
@@ -136,7 +137,6 @@ class Daemon:
                                           header_timeout_s=config.request_timeout_s,
                                           idle_timeout_s=config.request_timeout_s)
         self.notify = Notifier()
-        self._plugins = self._registered_plugins()
         self._stop = threading.Event()
         self._planning: tuple[int, multiprocessing.Process, Path] | None = None
         self._printing: tuple[int, SerialLink, threading.Thread] | None = None
@@ -161,8 +161,10 @@ class Daemon:
         f.flush()
         return f
 
-    @staticmethod
-    def _registered_plugins() -> set[str]:
+    @functools.cached_property
+    def _plugins(self) -> set[str]:
+        """Names of the plugins installed here, found at the first job that names one (importing
+        them all costs the daemon's start half a second)."""
         from ..pluginmanager import make_plugin_manager
 
         return {name for name, plugin in make_plugin_manager().list_name_plugin() if plugin is not None}
