@@ -397,6 +397,11 @@ def test_jobs_cannot_reach_outside_their_upload(daemon):
         assert words in str(info.value) and str(d.state) not in str(info.value), str(info.value)
         assert "not found" not in str(info.value)
     assert_nothing_left(d)
+    # A planner failure is reported in the upload's own terms too.
+    broken = d.api_upload({"submit.json": b'{"name": "broken"}', "job.yaml": b"mesh: f0.stl\n", "f0.stl": b"solid x"})
+    failed = d.wait(broken["id"])
+    assert failed["state"] == "failed" and "f0.stl" in failed["reason"], failed
+    assert str(d.state) not in failed["reason"] and "plan-" not in failed["reason"]
 
 
 def test_too_long_gcode_line_is_refused_at_submission_with_its_number(daemon, tmp_path):
