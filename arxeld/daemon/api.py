@@ -179,11 +179,12 @@ class ApiServer:
         for conn in list(self._conns.values()):
             self._drop(conn)
         self._sel.close()
+        self._pool.shutdown(wait=True, cancel_futures=True)  # here: only this thread submits to the pool
 
     def shutdown(self) -> None:
+        """Ask the loop to stop (from any thread); join the thread running serve_forever."""
         self._stop.set()
         self._wake_w.send(b"x")
-        self._pool.shutdown(wait=True, cancel_futures=True)
 
     def _accept(self, listener: socket.socket) -> None:
         for _ in range(64):  # a burst: take what is queued, then serve the others
