@@ -352,6 +352,8 @@ class Daemon:
             raise HttpError(409, f"job {job_id} is {job['state']}; cancel it first, then remove it")
         trash = self.spool_dir / f"deleted-{job_id}"
         with self._lock:
+            if job_id in {entry[0] for entry in (self._planning, self._printing) if entry is not None}:
+                raise HttpError(409, f"job {job_id} is still stopping; try again in a moment")
             if not self.store.delete(job_id, only_from=FINAL_STATES):
                 raise HttpError(409, f"job {job_id} changed state; try again")
             if self.job_dir(job_id).exists():
