@@ -879,3 +879,30 @@ def test_plan_local_without_a_toolpath_refuses_before_uploading(daemon):
     result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--socket", d.sock)
     assert result.returncode == 2 and "produced no G-code" in result.stderr and "Traceback" not in result.stderr
     assert d.api("GET", "/jobs") == []
+
+
+def _has_toolpath():
+    from arxeld.pluginmanager import make_plugin_manager
+
+    return bool(make_plugin_manager().hook.arxel_toolpath.get_hookimpls())
+
+
+HOST_COMMANDS = ("M105", "M110", "M115", "M155")  # the link's own lines, not the job's
+
+
+@pytest.mark.skipif(not _has_toolpath(), reason="no toolpath stage yet: planned jobs have nothing to print")
+def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, tmp_path):
+    tty, log = mock_printer
+    d = daemon(printer=tty)
+    job = d.submit(EXAMPLES / "ulna" / "job.yaml")
+    done = d.wait(job["id"], timeout=120)
+    assert done["state"] == "done", done
+    planned = (d.state / "jobs" / str(job["id"]) / "out" / "print.gcode").read_text()
+    executed = [c for c in log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
+    assert executed == [c for c in (line.split(";")[0].strip() for line in planned.splitlines()) if c]
+    # Planned here, printed there: the same G-code, uploaded with its report.
+    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--follow", "--socket", d.sock,
+                     timeout=180)
+    assert result.returncode == 0, result.stderr
+    local = d.api("GET", f"/jobs/{d.api('GET', '/jobs')[-1]['id']}")
+    assert local["kind"] == "gcode" and local["state"] == "done" and "report" in local
