@@ -906,3 +906,22 @@ def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, 
     assert result.returncode == 0, result.stderr
     local = d.api("GET", f"/jobs/{d.api('GET', '/jobs')[-1]['id']}")
     assert local["kind"] == "gcode" and local["state"] == "done" and "report" in local
+
+
+def test_restart_after_a_crash_turns_the_heaters_off_on_a_board_that_does_not_reset(tmp_path, daemon):
+    mock, tty, log = start_mock(tmp_path, "speedup=5&reset_on_open=0")
+    try:
+        d = daemon(printer=tty)
+        gcode = tmp_path / "hot.gcode"
+        gcode.write_text("M104 S205\nM140 S60\n" + moves(500))
+        job = d.submit(gcode)
+        poll(lambda: any(c.startswith("G1") for c in log.read_text().splitlines()), "a move ran")
+        d.kill9()  # no SIGTERM handler ran: the heaters are still on
+        assert "M104 S0" not in log.read_text().splitlines()
+        again = daemon(printer=tty)
+        poll(lambda: {"M104 S0", "M140 S0"} <= set(log.read_text().splitlines()), "the heaters were commanded off")
+        assert again.api("GET", f"/jobs/{job['id']}")["state"] == "interrupted"
+        assert "heaters were commanded off" in again.api("GET", f"/jobs/{job['id']}/log")["log"]
+    finally:
+        mock.terminate()
+        mock.wait(timeout=10)

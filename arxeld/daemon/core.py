@@ -25,6 +25,7 @@ import time
 import traceback
 from pathlib import Path
 
+import serial
 import typer
 
 from ..errors import ArxelError
@@ -46,6 +47,8 @@ MAX_MEMBERS = 64
 LOG_TXT = "log.txt"  # a job's log, in its folder
 LOG_MAX = 1024 * 1024
 PLAN_PROGRESS = ".progress.json"  # the planner's stage, in its attempt folder while it runs
+# Unnumbered, so the firmware takes them whatever line number it expects (as the link sends them).
+HEATERS_OFF = b"M104 S0\nM140 S0\n"
 STALL_S = 30.0  # a print loop silent this long stops the watchdog pings: systemd restarts us
 
 
@@ -602,8 +605,28 @@ class Daemon:
 
     # -- the API --------------------------------------------------------------------------
 
+    def _heaters_off_after_a_crash(self, interrupted: list[int]) -> None:
+        """A print cut short by a crash may have left heaters on: a board with native USB does
+        not reset when the port opens again. Command them off before anything else."""
+        if not interrupted or not self.printer:
+            return
+        try:
+            port = open_port(self.printer, self.baud, write_timeout=2.0)
+            try:
+                port.write(HEATERS_OFF)
+                port.flush()
+            finally:
+                port.close()
+            note = "the heaters were commanded off"
+        except (ArxelError, OSError, serial.SerialException) as exc:
+            note = f"could not command the heaters off ({exc})"
+        print(f"arxeld: {len(interrupted)} print(s) interrupted by a crash; {note}", file=sys.stderr)
+        for job_id in interrupted:
+            self._log(job_id, f"interrupted: the daemon stopped during the print; at restart {note}")
+
     def serve(self) -> None:
         interrupted = self.store.recover()
+        self._heaters_off_after_a_crash(interrupted)
         self.socket.unlink(missing_ok=True)  # ours: the state lock says no other daemon runs here
         listener = unix_listener(self.socket, self.server_limits.backlog)
         listeners = [(listener, None)] + ([(self._tcp, self.token)] if self._tcp else [])
