@@ -13,11 +13,11 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 from rich.table import Table
 
 from . import gridjson
+from .daemon.ctl import register as register_daemon_commands
 from .errors import ArxelError, RunFailed
 from .job import load_job
 from .pluginmanager import describe, make_plugin_manager
 from .profile import builtin_names, load_profile
-from .daemon.ctl import register as register_daemon_commands
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False,
                   help="arxeld client: plan arxel grids, inspect plugins and profiles, stream G-code.")

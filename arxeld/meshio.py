@@ -23,7 +23,8 @@ def load_mesh(path: Path, mm_per_unit: float, key: str = "mesh", job_file: Path 
         raise ArxelError(job_file, key, f"mesh '{path}' has vertices that are not finite numbers",
                          "export the mesh again")
     mesh.apply_scale(mm_per_unit)
-    if float(np.min(mesh.extents)) <= 0 or (mesh.is_watertight and abs(mesh.volume) <= 0):
+    # Flat in some axis, or closed but enclosing (next to) nothing: there is no inside to fill.
+    if float(np.min(mesh.extents)) <= 0 or (mesh.is_watertight and abs(mesh.volume) <= 1e-9 * np.prod(mesh.extents)):
         raise ArxelError(job_file, key, f"mesh '{path}' encloses no volume (it is flat or degenerate)",
                          "export a closed surface mesh of a solid")
     if mesh.is_watertight and mesh.is_winding_consistent and mesh.volume < 0:
