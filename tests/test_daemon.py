@@ -682,7 +682,9 @@ def test_status_pause_park_resume_and_every_line_once(tmp_path, daemon):
         poll(lambda: "G1 Z10 F6000" in log.read_text().splitlines(), "the printer parked")
         p = d.api("GET", f"/jobs/{job['id']}")["progress"]
         assert p["paused"] and p["lines_acknowledged"] < 102
-        job_moves = lambda: [c for c in log.read_text().splitlines() if c.endswith("F1200")]  # noqa: E731
+        def job_moves():
+            return [c for c in log.read_text().splitlines() if c.endswith("F1200")]
+
         held = len(job_moves())
         time.sleep(0.5)  # ten moves' worth: a paused printer runs none (the claim under test is that nothing happens)
         assert len(job_moves()) == held

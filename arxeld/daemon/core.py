@@ -81,8 +81,13 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, max_leaves: int) -> None:
-    """Child process: plan at low priority into a fresh folder; a one-line error goes to error.txt."""
+def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, max_leaves: int,
+                 max_cmd_size: int) -> None:
+    """Child process: plan at low priority into a fresh folder; a one-line error goes to error.txt.
+
+    The plan's G-code is checked against the printer's ``max_cmd_size`` here too, so that a
+    long check never holds up the daemon's main loop (and its watchdog).
+    """
     _die_with_parent(parent_pid)
     os.nice(10)
     from ..pipeline import run
@@ -103,6 +108,8 @@ def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, m
         job = load_job(job_file, limits=PlanLimits(max_cells, max_leaves), confine_to=upload)
         run(job, make_plugin_manager(), out, progress=progress)
         (out / PLAN_PROGRESS).unlink(missing_ok=True)
+        if (out / PRINT_GCODE).is_file():
+            gcodefile.check(out / PRINT_GCODE, max_cmd_size, PRINT_GCODE)
     except ArxelError as exc:
         (out / ERROR_TXT).write_text(_public(str(exc), upload, out) + "\n")
         raise SystemExit(2) from None
@@ -521,7 +528,8 @@ class Daemon:
         attempt = Path(tempfile.mkdtemp(dir=d, prefix="plan-"))
         proc = multiprocessing.get_context("spawn").Process(
             target=_plan_worker, daemon=True,
-            args=(str(d / "input" / JOB_YAML), str(attempt), os.getpid(), self.limits.max_cells, self.limits.max_leaves))
+            args=(str(d / "input" / JOB_YAML), str(attempt), os.getpid(), self.limits.max_cells, self.limits.max_leaves,
+                  self.profile.firmware.max_cmd_size))
         proc.start()
         self._planning = (job_id, proc, attempt)
 
@@ -533,8 +541,6 @@ class Daemon:
                 reason = err.read_text().strip() if err.is_file() else f"the planner exited with code {exitcode}"
                 self._set(job_id, "failed", reason, only_from=("planning",))
                 return
-            if (attempt / PRINT_GCODE).is_file():
-                gcodefile.check(attempt / PRINT_GCODE, self.profile.firmware.max_cmd_size, PRINT_GCODE)
             out, old = d / "out", d / "out.old"
             if out.exists():
                 out.rename(old)
@@ -544,9 +550,9 @@ class Daemon:
                 self._set(job_id, "ready", only_from=("planning",))
             else:
                 self._set(job_id, "done", "planned; no toolpath plugin produced G-code, so there is "
-                                     "nothing to print", only_from=("planning",))
-        except ArxelError as exc:
-            self._set(job_id, "failed", str(exc), only_from=("planning",))
+                          "nothing to print", only_from=("planning",))
+        except OSError as exc:  # a full disk, say: the job fails, the daemon goes on
+            self._set(job_id, "failed", f"could not keep the plan: {exc.strerror}", only_from=("planning",))
         finally:
             shutil.rmtree(attempt, ignore_errors=True)
 
