@@ -514,7 +514,11 @@ class Daemon:
             if self._planning is None and not self._stop.is_set():
                 job = self.store.next_in("queued", kind="plan")
                 if job is not None and self._set(job["id"], "planning", only_from=("queued",)):
-                    self._start_plan(job["id"])
+                    try:
+                        self._start_plan(job["id"])
+                    except OSError as exc:  # its folder is gone or the disk is full: this job fails, not the daemon
+                        self._set(job["id"], "failed", f"could not start the planner: {exc.strerror}",
+                                  only_from=("planning",))
             if self._printing is None and self.printer and not self._stop.is_set():
                 job = self.store.next_in("ready", autostart_only=True)
                 if job is not None and self._set(job["id"], "printing", only_from=("ready",)):
