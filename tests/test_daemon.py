@@ -390,6 +390,8 @@ def test_jobs_cannot_reach_outside_their_upload(daemon):
         ({"job.yaml": b"mesh: f0.stl\n"}, [("f0.stl", str(outside))], "not a plain file"),
         ({"job.yaml": b"mesh: f0.stl\nprofile: /etc/passwd\n", "f0.stl": mesh}, (), "profile: '/etc/passwd' is neither"),
         ({"job.yaml": b"mesh: f0.stl\nstages: {discretise: this}\n", "f0.stl": mesh}, (), "stages.discretise: 'this'"),
+        ({"job.yaml": b"a: &a [1, 1]\nb: &b [*a, *a]\nmesh: f0.stl\n", "f0.stl": mesh}, (), "aliases"),
+        ({"job.yaml": b"mesh: f0.stl\nregions: [\n", "f0.stl": mesh}, (), "YAML syntax error"),
     ]
     for members, links, words in refused:
         with pytest.raises(ArxelError) as info:

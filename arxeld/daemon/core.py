@@ -27,6 +27,7 @@ from pathlib import Path
 
 import serial
 import typer
+import yaml
 
 from ..errors import ArxelError
 from ..facts import ERROR_TXT, FINAL_STATES, PRINT_GCODE, REPORT_JSON
@@ -44,6 +45,7 @@ _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,120}$", re.ASCII)
 SUBMIT_JSON = "submit.json"  # an upload's own facts: {"name": str, "print": bool}
 JOB_YAML = "job.yaml"
 MAX_MEMBERS = 64
+MAX_YAML = 256 * 1024  # a job or profile file; meshes have no such cap
 LOG_TXT = "log.txt"  # a job's log, in its folder
 LOG_MAX = 1024 * 1024
 PLAN_PROGRESS = ".progress.json"  # the planner's stage, in its attempt folder while it runs
@@ -285,8 +287,30 @@ class Daemon:
         if seconds is not None and not (isinstance(seconds, (int, float)) and 0 <= seconds < 1e9):
             raise HttpError(400, f"{REPORT_JSON}: estimate.print_s must be a number of seconds")
 
+    @staticmethod
+    def _check_yaml(path: Path) -> None:
+        """Refuse YAML that costs far more to read than its size: huge files, and aliases
+        (a few lines of nested aliases stand for billions of values to validate)."""
+        if path.stat().st_size > MAX_YAML:
+            raise HttpError(400, f"{path.name} is larger than {MAX_YAML // 1024} KiB")
+        try:
+            for event in yaml.parse(path.read_text(encoding="utf-8")):
+                if isinstance(event, yaml.AliasEvent):
+                    raise HttpError(400, f"{path.name}: YAML aliases (*name) are not accepted in uploads; "
+                                    "write the values out")
+        except (yaml.YAMLError, UnicodeDecodeError):
+            pass  # load_job reports these with the line and column
+
     def _check_job(self, staging: Path, name: str) -> None:
         """Validate an uploaded job as the planner will load it; ``stages:`` names registered plugins only."""
+        self._check_yaml(staging / JOB_YAML)
+        try:
+            data = yaml.safe_load((staging / JOB_YAML).read_text(encoding="utf-8"))
+        except (yaml.YAMLError, UnicodeDecodeError):
+            data = None  # load_job reports it below, with the line and column
+        profile = data.get("profile") if isinstance(data, dict) else None
+        if isinstance(profile, str) and _SAFE_NAME.match(profile) and (staging / profile).is_file():
+            self._check_yaml(staging / profile)
         loaded = load_job(staging / JOB_YAML, limits=self.limits, confine_to=staging)
         for stage, plugin in loaded.job.stages.model_dump().items():
             if plugin is not None and plugin not in self._plugins:
