@@ -28,6 +28,17 @@ from conftest import EXAMPLES, ROOT, run_cli
 from arxeld.facts import FINAL_STATES as FINAL
 
 
+def _has_toolpath():
+    from arxeld.pluginmanager import make_plugin_manager
+
+    return bool(make_plugin_manager().hook.arxel_toolpath.get_hookimpls())
+
+
+TOOLPATH = _has_toolpath()
+PLANNED = "ready" if TOOLPATH else "done"  # where a plan held with --no-print ends
+SETTLED = ("ready",) + FINAL
+
+
 def make_tar(members, symlinks=()):
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w") as tar:
@@ -135,11 +146,12 @@ def daemon(tmp_path):
 
 def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
     d = daemon()
-    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--wait", "--socket", d.sock)
+    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--no-print", "--socket", d.sock)
     assert result.returncode == 0, result.stderr
-    job = d.api("GET", "/jobs/1")
-    assert job["state"] == "done" and "nothing to print" in job["reason"]
+    job = d.wait(1, states=SETTLED)
+    assert job["state"] == PLANNED and (TOOLPATH or "nothing to print" in job["reason"]), job
     assert job["artifacts"] == ["grid.json", "report.json"]
+    assert (d.state / "jobs" / "1" / "print.gcode").is_file() == TOOLPATH  # the plan's G-code became the job's
     assert job["report"]["arxels"]["by_level"] == {"0": 8, "1": 104, "2": 256}
     # The daemon works on uploaded copies under its own state directory.
     inputs = sorted(p.name for p in (d.state / "jobs" / "1" / "input").iterdir())
@@ -194,8 +206,8 @@ def test_kill_9_while_printing_leaves_the_job_interrupted(tmp_path, daemon):
         assert again.wait(waiting["id"], states=("printing",) + FINAL)["state"] == "printing"
         assert again.api("POST", f"/jobs/{waiting['id']}/cancel", {})["state"] == "cancelled"
         # The daemon still works after the crash.
-        second = again.submit(EXAMPLES / "ulna" / "job.yaml")
-        assert again.wait(second["id"])["state"] == "done"
+        second = again.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)
+        assert again.wait(second["id"], states=SETTLED)["state"] == PLANNED
     finally:
         mock.terminate()
         mock.wait(timeout=10)
@@ -500,17 +512,18 @@ def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_la
     job_file = tmp_path / "big.yaml"  # about 3 s of planning here
     job_file.write_text("mesh: ulna.stl\nunits: m\nscale: 1.5\nresolution: 2\n")
     d = daemon()
-    job = d.submit(job_file)
+    job = d.submit(job_file, print_it=False)
     d.wait(job["id"], states=("planning",))
     poll(lambda: _planner_of(d.proc.pid) is not None, "the planner started")
     planner = _planner_of(d.proc.pid)
     d.kill9()
     poll(lambda: _gone(planner), "the planner died with the daemon", timeout=10)
     again = daemon()
-    done = again.wait(job["id"], timeout=90)
-    assert done["state"] == "done", done
+    done = again.wait(job["id"], states=SETTLED, timeout=90)
+    assert done["state"] == PLANNED, done
     assert done["artifacts"] == ["grid.json", "report.json"] and done["report"]["arxels"]["leaves"] > 0
-    assert sorted(p.name for p in (again.state / "jobs" / str(job["id"])).iterdir()) == ["input", "log.txt", "out"]
+    assert sorted(p.name for p in (again.state / "jobs" / str(job["id"])).iterdir()) == \
+        ["input", "log.txt", "out"] + (["print.gcode"] if TOOLPATH else [])
 
 
 def test_idle_connection_flood_does_not_lock_out_clients(daemon):
@@ -799,24 +812,24 @@ def test_follow_exit_codes_for_done_failed_and_ctrl_c(tmp_path, daemon):
 
 def test_artifacts_download_byte_identical_and_logs(daemon, tmp_path):
     d = daemon()
-    job = d.submit(EXAMPLES / "ulna" / "job.yaml")
-    assert d.wait(job["id"])["state"] == "done"
+    job = d.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)
+    assert d.wait(job["id"], states=SETTLED)["state"] == PLANNED
     result = run_cli("artifacts", job["id"], "--out", tmp_path / "dl", "--socket", d.sock, "--json")
     assert result.returncode == 0, result.stderr
     files = json.loads(result.stdout)
-    assert set(files) == {"job.yaml", "f0-ulna.stl", "grid.json", "report.json"}
+    assert set(files) == {"job.yaml", "f0-ulna.stl", "grid.json", "report.json"} | ({"print.gcode"} if TOOLPATH else set())
     folder = d.state / "jobs" / str(job["id"])
     for name in files:
         mine = (tmp_path / "dl" / name).read_bytes()
-        assert mine == ((folder / "out" / name) if (folder / "out" / name).exists() else folder / "input" / name) \
-            .read_bytes() and len(mine) == files[name]
+        kept = next(p for p in (folder / "out" / name, folder / "input" / name, folder / name) if p.exists())
+        assert mine == kept.read_bytes() and len(mine) == files[name]
     assert (tmp_path / "dl" / "f0-ulna.stl").read_bytes() == (EXAMPLES / "meshes" / "ulna.stl").read_bytes()
     with pytest.raises(ArxelError, match="has no file"):
         d.api("GET", f"/jobs/{job['id']}/artifacts/arxeld.sqlite3")
     log = run_cli("logs", job["id"], "--socket", d.sock).stdout
-    assert "submitted" in log and "planning" in log and "done: planned" in log
+    assert "submitted" in log and "planning" in log and f"{PLANNED}" in log.splitlines()[-1]
     listed = json.loads(run_cli("jobs", "--json", "--socket", d.sock).stdout)
-    assert [j["state"] for j in listed] == ["done"]
+    assert [j["state"] for j in listed] == [PLANNED]
 
 
 def test_config_file_is_validated_and_flags_override_it(tmp_path, daemon):
@@ -878,6 +891,7 @@ def test_shipped_config_example_is_valid():
     assert config.printer == "/dev/ttyACM0" and config.max_connections == 256 and config.listen is None
 
 
+@pytest.mark.skipif(TOOLPATH, reason="there is a toolpath stage: the planned end-to-end test covers --plan-local")
 def test_plan_local_without_a_toolpath_refuses_before_uploading(daemon):
     d = daemon()
     result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--socket", d.sock)
@@ -885,23 +899,18 @@ def test_plan_local_without_a_toolpath_refuses_before_uploading(daemon):
     assert d.api("GET", "/jobs") == []
 
 
-def _has_toolpath():
-    from arxeld.pluginmanager import make_plugin_manager
-
-    return bool(make_plugin_manager().hook.arxel_toolpath.get_hookimpls())
-
-
 HOST_COMMANDS = ("M105", "M110", "M115", "M155")  # the link's own lines, not the job's
 
 
-@pytest.mark.skipif(not _has_toolpath(), reason="no toolpath stage yet: planned jobs have nothing to print")
+@pytest.mark.skipif(not TOOLPATH, reason="no toolpath stage yet: planned jobs have nothing to print")
 def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, tmp_path):
     tty, log = mock_printer
     d = daemon(printer=tty)
     job = d.submit(EXAMPLES / "ulna" / "job.yaml")
     done = d.wait(job["id"], timeout=120)
     assert done["state"] == "done", done
-    planned = (d.state / "jobs" / str(job["id"]) / "out" / "print.gcode").read_text()
+    assert done["artifacts"] == ["grid.json", "report.json"]  # the G-code moved out: it is the job's now
+    planned = (d.state / "jobs" / str(job["id"]) / "print.gcode").read_text()
     executed = [c for c in log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
     assert executed == [c for c in (line.split(";")[0].strip() for line in planned.splitlines()) if c]
     # Planned here, printed there: the same G-code, uploaded with its report.

@@ -186,9 +186,9 @@ class Daemon:
     def job_dir(self, job_id: int) -> Path:
         return self.jobs_dir / str(job_id)
 
-    def gcode_path(self, job: dict) -> Path:
-        d = self.job_dir(job["id"])
-        return d / "out" / PRINT_GCODE if job["kind"] == "plan" else d / PRINT_GCODE
+    def gcode_path(self, job_id: int) -> Path:
+        """What a job prints: its uploaded G-code, or the one its plan wrote (moved out of ``out/``)."""
+        return self.job_dir(job_id) / PRINT_GCODE
 
     def submit(self, upload: Path) -> dict:
         """Store an uploaded tar as a new job; anything malformed is refused and leaves nothing."""
@@ -417,11 +417,12 @@ class Daemon:
 
     def artifacts(self, job_id: int) -> dict[str, Path]:
         """A job's files by download name: its upload, what its plan wrote, its G-code."""
-        job, d = self._get(job_id), self.job_dir(job_id)
+        self._get(job_id)
+        d = self.job_dir(job_id)
         files = {p.name: p for folder in (d / "input", d / "out") if folder.is_dir() for p in sorted(folder.iterdir())
                  if p.is_file()}
-        if job["kind"] == "gcode" and (d / PRINT_GCODE).is_file():
-            files[PRINT_GCODE] = d / PRINT_GCODE
+        if self.gcode_path(job_id).is_file():
+            files[PRINT_GCODE] = self.gcode_path(job_id)
         return files
 
     def artifact(self, job_id: int, name: str) -> Path:
@@ -575,6 +576,7 @@ class Daemon:
             attempt.rename(out)
             shutil.rmtree(old, ignore_errors=True)
             if (out / PRINT_GCODE).is_file():
+                (out / PRINT_GCODE).replace(self.gcode_path(job_id))
                 self._set(job_id, "ready", only_from=("planning",))
             else:
                 self._set(job_id, "done", "planned; no toolpath plugin produced G-code, so there is "
@@ -600,7 +602,7 @@ class Daemon:
         """The print thread: whatever happens, the printer is freed and the job ends."""
         job_id = job["id"]
         try:
-            gcode = self.gcode_path(job)
+            gcode = self.gcode_path(job_id)
             report = self.job_dir(job_id) / "out" / REPORT_JSON
             estimate = json.loads(report.read_text()).get("estimate", {}).get("print_s") if report.is_file() else None
             total = sum(1 for _ in gcodefile.file_commands(gcode))
