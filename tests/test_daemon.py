@@ -28,15 +28,7 @@ from conftest import EXAMPLES, ROOT, run_cli
 from arxeld.facts import FINAL_STATES as FINAL
 
 
-def _has_toolpath():
-    from arxeld.pluginmanager import make_plugin_manager
-
-    return bool(make_plugin_manager().hook.arxel_toolpath.get_hookimpls())
-
-
-TOOLPATH = _has_toolpath()
-PLANNED = "ready" if TOOLPATH else "done"  # where a plan held with --no-print ends
-SETTLED = ("ready",) + FINAL
+SETTLED = ("ready",) + FINAL  # a plan held with --no-print ends ready
 
 
 def make_tar(members, symlinks=()):
@@ -149,10 +141,10 @@ def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
     result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--no-print", "--socket", d.sock)
     assert result.returncode == 0, result.stderr
     job = d.wait(1, states=SETTLED)
-    assert job["state"] == PLANNED and (TOOLPATH or "nothing to print" in job["reason"]), job
-    assert job["artifacts"] == ["grid.json", "report.json"]
-    assert (d.state / "jobs" / "1" / "print.gcode").is_file() == TOOLPATH  # the plan's G-code became the job's
-    assert job["report"]["arxels"]["by_level"] == {"0": 8, "1": 104, "2": 256}
+    assert job["state"] == "ready", job
+    assert job["artifacts"] == ["grid.json", "grid.npz", "report.json"]
+    assert (d.state / "jobs" / "1" / "print.gcode").is_file()  # the plan's G-code became the job's
+    assert job["report"]["audit"]["collisions"] == 0 and job["report"]["arxels"]["by_level"]["1"] > 0
     # The daemon works on uploaded copies under its own state directory.
     inputs = sorted(p.name for p in (d.state / "jobs" / "1" / "input").iterdir())
     assert inputs == ["f0-ulna.stl", "job.yaml"]
@@ -206,8 +198,8 @@ def test_kill_9_while_printing_leaves_the_job_interrupted(tmp_path, daemon):
         assert again.wait(waiting["id"], states=("printing",) + FINAL)["state"] == "printing"
         assert again.api("POST", f"/jobs/{waiting['id']}/cancel", {})["state"] == "cancelled"
         # The daemon still works after the crash.
-        second = again.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)
-        assert again.wait(second["id"], states=SETTLED)["state"] == PLANNED
+        second = again.submit(marker, print_it=False)  # (planning after a crash: the kill -9 planning test)
+        assert again.wait(second["id"], states=SETTLED)["state"] == "ready"
     finally:
         mock.terminate()
         mock.wait(timeout=10)
@@ -508,11 +500,8 @@ def _gone(pid):
 
 
 def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_later(tmp_path, daemon):
-    shutil.copy(EXAMPLES / "meshes" / "ulna.stl", tmp_path / "ulna.stl")
-    job_file = tmp_path / "big.yaml"  # about 3 s of planning here
-    job_file.write_text("mesh: ulna.stl\nunits: m\nscale: 1.5\nresolution: 2\n")
     d = daemon()
-    job = d.submit(job_file, print_it=False)
+    job = d.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)  # about 2 s of planning after 1 s of imports
     d.wait(job["id"], states=("planning",))
     poll(lambda: _planner_of(d.proc.pid) is not None, "the planner started")
     planner = _planner_of(d.proc.pid)
@@ -520,10 +509,14 @@ def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_la
     poll(lambda: _gone(planner), "the planner died with the daemon", timeout=10)
     again = daemon()
     done = again.wait(job["id"], states=SETTLED, timeout=90)
-    assert done["state"] == PLANNED, done
-    assert done["artifacts"] == ["grid.json", "report.json"] and done["report"]["arxels"]["leaves"] > 0
+    assert done["state"] == "ready", done
+    assert done["artifacts"] == ["grid.json", "grid.npz", "report.json"] and done["report"]["arxels"]["leaves"] > 0
     assert sorted(p.name for p in (again.state / "jobs" / str(job["id"])).iterdir()) == \
-        ["input", "log.txt", "out"] + (["print.gcode"] if TOOLPATH else [])
+        ["input", "log.txt", "out", "print.gcode"]
+    # The kill came mid-plan: planned twice, ready once, after the second start.
+    states = [line.split(" ", 2)[2].split(":")[0] for line in again.api("GET", f"/jobs/{job['id']}/log")["log"]
+              .splitlines()]
+    assert states.count("planning") == 2 and states.count("ready") == 1 and states[-1] == "ready", states
 
 
 def test_idle_connection_flood_does_not_lock_out_clients(daemon):
@@ -813,11 +806,11 @@ def test_follow_exit_codes_for_done_failed_and_ctrl_c(tmp_path, daemon):
 def test_artifacts_download_byte_identical_and_logs(daemon, tmp_path):
     d = daemon()
     job = d.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)
-    assert d.wait(job["id"], states=SETTLED)["state"] == PLANNED
+    assert d.wait(job["id"], states=SETTLED)["state"] == "ready"
     result = run_cli("artifacts", job["id"], "--out", tmp_path / "dl", "--socket", d.sock, "--json")
     assert result.returncode == 0, result.stderr
     files = json.loads(result.stdout)
-    assert set(files) == {"job.yaml", "f0-ulna.stl", "grid.json", "report.json"} | ({"print.gcode"} if TOOLPATH else set())
+    assert set(files) == {"job.yaml", "f0-ulna.stl", "grid.json", "grid.npz", "report.json", "print.gcode"}
     folder = d.state / "jobs" / str(job["id"])
     for name in files:
         mine = (tmp_path / "dl" / name).read_bytes()
@@ -827,9 +820,9 @@ def test_artifacts_download_byte_identical_and_logs(daemon, tmp_path):
     with pytest.raises(ArxelError, match="has no file"):
         d.api("GET", f"/jobs/{job['id']}/artifacts/arxeld.sqlite3")
     log = run_cli("logs", job["id"], "--socket", d.sock).stdout
-    assert "submitted" in log and "planning" in log and f"{PLANNED}" in log.splitlines()[-1]
+    assert "submitted" in log and "planning" in log and "ready" in log.splitlines()[-1]
     listed = json.loads(run_cli("jobs", "--json", "--socket", d.sock).stdout)
-    assert [j["state"] for j in listed] == [PLANNED]
+    assert [j["state"] for j in listed] == ["ready"]
 
 
 def test_config_file_is_validated_and_flags_override_it(tmp_path, daemon):
@@ -891,10 +884,13 @@ def test_shipped_config_example_is_valid():
     assert config.printer == "/dev/ttyACM0" and config.max_connections == 256 and config.listen is None
 
 
-@pytest.mark.skipif(TOOLPATH, reason="there is a toolpath stage: the planned end-to-end test covers --plan-local")
-def test_plan_local_without_a_toolpath_refuses_before_uploading(daemon):
+def test_plan_local_without_gcode_refuses_before_uploading(daemon, tmp_path):
+    job = yaml.safe_load((EXAMPLES / "ulna" / "job.yaml").read_text())
+    job["mesh"] = str(EXAMPLES / "meshes" / "ulna.stl")
+    job["output"] = dict(job.get("output") or {}, gcode=False)
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump(job))
     d = daemon()
-    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--socket", d.sock)
+    result = run_cli("submit", tmp_path / "job.yaml", "--plan-local", "--socket", d.sock)
     assert result.returncode == 2 and "produced no G-code" in result.stderr and "Traceback" not in result.stderr
     assert d.api("GET", "/jobs") == []
 
@@ -902,23 +898,24 @@ def test_plan_local_without_a_toolpath_refuses_before_uploading(daemon):
 HOST_COMMANDS = ("M105", "M110", "M115", "M155")  # the link's own lines, not the job's
 
 
-@pytest.mark.skipif(not TOOLPATH, reason="no toolpath stage yet: planned jobs have nothing to print")
 def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, tmp_path):
     tty, log = mock_printer
     d = daemon(printer=tty)
     job = d.submit(EXAMPLES / "ulna" / "job.yaml")
     done = d.wait(job["id"], timeout=120)
     assert done["state"] == "done", done
-    assert done["artifacts"] == ["grid.json", "report.json"]  # the G-code moved out: it is the job's now
+    assert done["artifacts"] == ["grid.json", "grid.npz", "report.json"]  # the G-code moved out: it is the job's now
     planned = (d.state / "jobs" / str(job["id"]) / "print.gcode").read_text()
     executed = [c for c in log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
     assert executed == [c for c in (line.split(";")[0].strip() for line in planned.splitlines()) if c]
-    # Planned here, printed there: the same G-code, uploaded with its report.
-    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--follow", "--socket", d.sock,
-                     timeout=180)
+    # Planned here, printed there: the same G-code (planning is deterministic), uploaded with its report.
+    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--no-print", "--json",
+                     "--socket", d.sock, timeout=180)
     assert result.returncode == 0, result.stderr
-    local = d.api("GET", f"/jobs/{d.api('GET', '/jobs')[-1]['id']}")
-    assert local["kind"] == "gcode" and local["state"] == "done" and "report" in local
+    local = d.api("GET", f"/jobs/{json.loads(result.stdout)['id']}")
+    assert local["kind"] == "gcode" and local["state"] == "ready" and local["name"] == "ulna/job.yaml"
+    assert local["report"]["estimate"] == done["report"]["estimate"]
+    assert (d.state / "jobs" / str(local["id"]) / "print.gcode").read_text() == planned
 
 
 def test_restart_after_a_crash_turns_the_heaters_off_on_a_board_that_does_not_reset(tmp_path, daemon):

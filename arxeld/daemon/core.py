@@ -108,7 +108,7 @@ def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, m
 
     try:
         job = load_job(job_file, limits=PlanLimits(max_cells, max_leaves), confine_to=upload)
-        run(job, make_plugin_manager(), out, progress=progress)
+        run(job, make_plugin_manager(), out, progress=progress, allow_import=False)
         (out / PLAN_PROGRESS).unlink(missing_ok=True)
         if (out / PRINT_GCODE).is_file():
             gcodefile.check(out / PRINT_GCODE, max_cmd_size, PRINT_GCODE)

@@ -209,8 +209,8 @@ def _submit_planned_here(target: client.Target, file: Path, print_it: bool, err:
         run(job, make_plugin_manager(), Path(tmp))
         gcode = Path(tmp) / PRINT_GCODE
         if not gcode.is_file():
-            raise ArxelError(file, None, "the plan produced no G-code (no toolpath plugin), so there is nothing "
-                             "to print", "install a toolpath plugin, or submit without --plan-local")
+            raise ArxelError(file, "output.gcode", "the plan produced no G-code, so there is nothing to print",
+                             "set output.gcode: true (and have a toolpath plugin), or submit without --plan-local")
         with client.bundle(gcode, print_it, name=f"{file.resolve().parent.name}/{file.name}",
                            report=Path(tmp) / REPORT_JSON) as upload:
             return client.call(target, "POST", "/jobs", upload=upload, timeout=120.0)
