@@ -935,3 +935,11 @@ def test_restart_after_a_crash_turns_the_heaters_off_on_a_board_that_does_not_re
     finally:
         mock.terminate()
         mock.wait(timeout=10)
+
+
+def test_plan_limits_set_on_the_daemon_reach_the_planner(daemon):
+    d = daemon(extra=["--max-leaves", "50"])  # the ulna example makes 97 arxels
+    job = d.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)
+    failed = d.wait(job["id"])
+    assert failed["state"] == "failed" and "regions: " in failed["reason"], failed
+    assert "over the limit of 50" in failed["reason"] and str(d.state) not in failed["reason"]
