@@ -225,6 +225,15 @@ def test_advanced_ok_acks_by_line_number_so_lost_oks_do_not_leak():
     assert second[0] == first[-1] + 1 and len(second) == len(first)
 
 
+def test_advanced_ok_naming_a_line_never_sent_counts_as_one_ok():
+    host = ready_host(rx_buffer_bytes=128)
+    host.start_job(moves(100), 0.0)
+    first = sent_lines(host.data_to_send(0.0))
+    host.receive_data(b"ok N%d P15 B3\n" % first[0], 0.1)
+    host.receive_data(b"ok N9%d P15 B3\n" % first[1], 0.1)  # a digit hit by noise
+    assert len(first) > 2 and [f.n for f in host._in_flight] == first[2:]  # not every line up to N9...
+
+
 def test_job_finishes_only_when_the_last_line_is_proven_accepted():
     host = ready_host()
     host.start_job(["G28", "; comment", "", "G1 X1"], 0.0)
@@ -284,6 +293,17 @@ def test_resend_for_a_line_not_yet_sent_is_ignored():
     host.receive_data(b"Resend: %d\nok\n" % (first[-1] + 5), 0.1)
     assert host.stats.resend_requests_ignored == 1
     assert sent_lines(host.data_to_send(0.1))[0] == first[-1] + 1
+
+
+def test_a_resend_request_hit_by_noise_is_checked_against_its_error_line():
+    host, first = _printing()
+    # "Resend: 3" with its first digit hit by noise: the error line before it says Last Line: 2.
+    host.receive_data(b"Error:checksum mismatch, Last Line: 2\nResend: 8003\nok\n", 0.1)
+    assert host.state == LinkState.PRINTING and host.stats.resend_requests_ignored == 0
+    assert sent_lines(host.data_to_send(0.1))[0] == 3
+    # Both hit (neither names a line in the history): noise, ignored.
+    host.receive_data(b"Error:checksum mismatch, Last Line: 7002\nResend: 9003\nok\n", 0.2)
+    assert host.state == LinkState.PRINTING and host.stats.resend_requests_ignored == 1
 
 
 def test_resend_outside_history_aborts_rather_than_send_a_wrong_line():
