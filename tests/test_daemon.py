@@ -25,10 +25,13 @@ from arxeld.errors import ArxelError
 
 from conftest import EXAMPLES, ROOT, run_cli
 
+from arxeld.facts import ARXELS_OBJ, GRID_JSON, GRID_NPZ, PREVIEW_PNG, REPORT_JSON, TOOLPATH_OBJ
 from arxeld.facts import FINAL_STATES as FINAL
 
 
 SETTLED = ("ready",) + FINAL  # a plan held with --no-print ends ready
+# What planning examples/ulna/job.yaml leaves in out/ (its G-code moves out: it is the job's).
+ULNA_OUT = sorted([ARXELS_OBJ, GRID_JSON, GRID_NPZ, PREVIEW_PNG, REPORT_JSON, TOOLPATH_OBJ])
 
 
 def make_tar(members, symlinks=()):
@@ -142,7 +145,7 @@ def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
     assert result.returncode == 0, result.stderr
     job = d.wait(1, states=SETTLED)
     assert job["state"] == "ready", job
-    assert job["artifacts"] == ["grid.json", "grid.npz", "report.json"]
+    assert job["artifacts"] == ULNA_OUT
     assert (d.state / "jobs" / "1" / "print.gcode").is_file()  # the plan's G-code became the job's
     assert job["report"]["audit"]["collisions"] == 0 and job["report"]["arxels"]["by_level"]["1"] > 0
     # The daemon works on uploaded copies under its own state directory.
@@ -510,7 +513,7 @@ def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_la
     again = daemon()
     done = again.wait(job["id"], states=SETTLED, timeout=90)
     assert done["state"] == "ready", done
-    assert done["artifacts"] == ["grid.json", "grid.npz", "report.json"] and done["report"]["arxels"]["leaves"] > 0
+    assert done["artifacts"] == ULNA_OUT and done["report"]["arxels"]["leaves"] > 0
     assert sorted(p.name for p in (again.state / "jobs" / str(job["id"])).iterdir()) == \
         ["input", "log.txt", "out", "print.gcode"]
     # The kill came mid-plan: planned twice, ready once, after the second start.
@@ -810,7 +813,7 @@ def test_artifacts_download_byte_identical_and_logs(daemon, tmp_path):
     result = run_cli("artifacts", job["id"], "--out", tmp_path / "dl", "--socket", d.sock, "--json")
     assert result.returncode == 0, result.stderr
     files = json.loads(result.stdout)
-    assert set(files) == {"job.yaml", "f0-ulna.stl", "grid.json", "grid.npz", "report.json", "print.gcode"}
+    assert sorted(files) == sorted(ULNA_OUT + ["f0-ulna.stl", "job.yaml", "print.gcode"])
     folder = d.state / "jobs" / str(job["id"])
     for name in files:
         mine = (tmp_path / "dl" / name).read_bytes()
@@ -904,7 +907,7 @@ def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, 
     job = d.submit(EXAMPLES / "ulna" / "job.yaml")
     done = d.wait(job["id"], timeout=120)
     assert done["state"] == "done", done
-    assert done["artifacts"] == ["grid.json", "grid.npz", "report.json"]  # the G-code moved out: it is the job's now
+    assert done["artifacts"] == ULNA_OUT
     planned = (d.state / "jobs" / str(job["id"]) / "print.gcode").read_text()
     executed = [c for c in log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
     assert executed == [c for c in (line.split(";")[0].strip() for line in planned.splitlines()) if c]
