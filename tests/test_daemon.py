@@ -34,6 +34,18 @@ SETTLED = ("ready",) + FINAL  # a plan held with --no-print ends ready
 ULNA_OUT = sorted([ARXELS_OBJ, GRID_JSON, GRID_NPZ, PREVIEW_PNG, REPORT_JSON, TOOLPATH_OBJ])
 
 
+def quick_job(tmp_path, **output):
+    """The ulna example without its preview (matplotlib takes longer than the plan), for
+    tests about the daemon rather than the plan."""
+    job = yaml.safe_load((EXAMPLES / "ulna" / "job.yaml").read_text())
+    job["mesh"] = str(EXAMPLES / "meshes" / "ulna.stl")
+    job["output"] = dict(job.get("output") or {}, preview=False, **output)
+    path = tmp_path / "ulna" / "job.yaml"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(yaml.safe_dump(job))
+    return path
+
+
 def make_tar(members, symlinks=()):
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w") as tar:
@@ -808,12 +820,12 @@ def test_follow_exit_codes_for_done_failed_and_ctrl_c(tmp_path, daemon):
 
 def test_artifacts_download_byte_identical_and_logs(daemon, tmp_path):
     d = daemon()
-    job = d.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)
+    job = d.submit(quick_job(tmp_path), print_it=False)
     assert d.wait(job["id"], states=SETTLED)["state"] == "ready"
     result = run_cli("artifacts", job["id"], "--out", tmp_path / "dl", "--socket", d.sock, "--json")
     assert result.returncode == 0, result.stderr
     files = json.loads(result.stdout)
-    assert sorted(files) == sorted(ULNA_OUT + ["f0-ulna.stl", "job.yaml", "print.gcode"])
+    assert sorted(files) == sorted(set(ULNA_OUT) - {PREVIEW_PNG} | {"f0-ulna.stl", "job.yaml", "print.gcode"})
     folder = d.state / "jobs" / str(job["id"])
     for name in files:
         mine = (tmp_path / "dl" / name).read_bytes()
@@ -888,12 +900,8 @@ def test_shipped_config_example_is_valid():
 
 
 def test_plan_local_without_gcode_refuses_before_uploading(daemon, tmp_path):
-    job = yaml.safe_load((EXAMPLES / "ulna" / "job.yaml").read_text())
-    job["mesh"] = str(EXAMPLES / "meshes" / "ulna.stl")
-    job["output"] = dict(job.get("output") or {}, gcode=False)
-    (tmp_path / "job.yaml").write_text(yaml.safe_dump(job))
     d = daemon()
-    result = run_cli("submit", tmp_path / "job.yaml", "--plan-local", "--socket", d.sock)
+    result = run_cli("submit", quick_job(tmp_path, gcode=False), "--plan-local", "--socket", d.sock)
     assert result.returncode == 2 and "produced no G-code" in result.stderr and "Traceback" not in result.stderr
     assert d.api("GET", "/jobs") == []
 
@@ -940,9 +948,9 @@ def test_restart_after_a_crash_turns_the_heaters_off_on_a_board_that_does_not_re
         mock.wait(timeout=10)
 
 
-def test_plan_limits_set_on_the_daemon_reach_the_planner(daemon):
+def test_plan_limits_set_on_the_daemon_reach_the_planner(daemon, tmp_path):
     d = daemon(extra=["--max-leaves", "50"])  # the ulna example makes 97 arxels
-    job = d.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)
+    job = d.submit(quick_job(tmp_path), print_it=False)
     failed = d.wait(job["id"])
     assert failed["state"] == "failed" and "regions: " in failed["reason"], failed
     assert "over the limit of 50" in failed["reason"] and str(d.state) not in failed["reason"]
