@@ -735,10 +735,15 @@ def test_estop_sends_m112_and_fails_the_job(tmp_path, daemon):
         ended = d.wait(job["id"])
         assert ended["state"] == "failed" and "emergency stop" in ended["reason"]
         # With its emergency parser the mock halts as the M112 bytes arrive (M112 does not enter
-        # its log of executed commands), so the log stops growing: four moves' worth shows that.
-        ran = len(log.read_text().splitlines())
-        time.sleep(0.8)
-        assert len(log.read_text().splitlines()) == ran and ran < 100
+        # its log of executed commands), so the log stops growing. A running mock logs a move
+        # every 0.2 s: once it has been quiet for two moves, four more moves' worth shows the halt.
+        def quiet_for(seconds):
+            before = len(log.read_text().splitlines())
+            time.sleep(seconds)
+            return len(log.read_text().splitlines()) == before
+
+        poll(lambda: quiet_for(0.4), "the mock stopped running moves")
+        assert quiet_for(0.8) and len(log.read_text().splitlines()) < 100
         assert "emergency stop" in run_cli("logs", job["id"], "--socket", d.sock).stdout
         with pytest.raises(ArxelError, match="nothing is printing"):
             d.api("POST", "/printer/estop", {})
