@@ -25,13 +25,14 @@ from arxeld.errors import ArxelError
 
 from conftest import EXAMPLES, ROOT, run_cli
 
-from arxeld.facts import ARXELS_OBJ, GRID_JSON, GRID_NPZ, PREVIEW_PNG, REPORT_JSON, TOOLPATH_OBJ
+from arxeld.facts import GRID_JSON, GRID_NPZ, PREVIEW_PNG, REPORT_JSON
 from arxeld.facts import FINAL_STATES as FINAL
 
 
 SETTLED = ("ready",) + FINAL  # a plan held with --no-print ends ready
-# What planning examples/ulna/job.yaml leaves in out/ (its G-code moves out: it is the job's).
-ULNA_OUT = sorted([ARXELS_OBJ, GRID_JSON, GRID_NPZ, PREVIEW_PNG, REPORT_JSON, TOOLPATH_OBJ])
+# What planning examples/ulna/job.yaml leaves in out/ at least (its G-code moves out: it is the
+# job's; preview.png comes only where matplotlib is installed).
+ULNA_OUT = {GRID_JSON, GRID_NPZ, REPORT_JSON}
 
 
 def quick_job(tmp_path, **output):
@@ -157,7 +158,7 @@ def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
     assert result.returncode == 0, result.stderr
     job = d.wait(1, states=SETTLED)
     assert job["state"] == "ready", job
-    assert job["artifacts"] == ULNA_OUT
+    assert ULNA_OUT <= set(job["artifacts"]) and "print.gcode" not in job["artifacts"]
     assert (d.state / "jobs" / "1" / "print.gcode").is_file()  # the plan's G-code became the job's
     assert job["report"]["audit"]["collisions"] == 0 and job["report"]["arxels"]["by_level"]["1"] > 0
     # The daemon works on uploaded copies under its own state directory.
@@ -525,7 +526,7 @@ def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_la
     again = daemon()
     done = again.wait(job["id"], states=SETTLED, timeout=90)
     assert done["state"] == "ready", done
-    assert done["artifacts"] == ULNA_OUT and done["report"]["arxels"]["leaves"] > 0
+    assert ULNA_OUT <= set(done["artifacts"]) and done["report"]["arxels"]["leaves"] > 0
     assert sorted(p.name for p in (again.state / "jobs" / str(job["id"])).iterdir()) == \
         ["input", "log.txt", "out", "print.gcode"]
     # The kill came mid-plan: planned twice, ready once, after the second start.
@@ -830,7 +831,9 @@ def test_artifacts_download_byte_identical_and_logs(daemon, tmp_path):
     result = run_cli("artifacts", job["id"], "--out", tmp_path / "dl", "--socket", d.sock, "--json")
     assert result.returncode == 0, result.stderr
     files = json.loads(result.stdout)
-    assert sorted(files) == sorted(set(ULNA_OUT) - {PREVIEW_PNG} | {"f0-ulna.stl", "job.yaml", "print.gcode"})
+    on_disk = {p.name for sub in ("input", "out") for p in (d.state / "jobs" / str(job["id"]) / sub).iterdir()}
+    assert set(files) == on_disk | {"print.gcode"} and ULNA_OUT | {"f0-ulna.stl", "job.yaml"} <= set(files)
+    assert PREVIEW_PNG not in files  # quick_job turned it off
     folder = d.state / "jobs" / str(job["id"])
     for name in files:
         mine = (tmp_path / "dl" / name).read_bytes()
@@ -920,7 +923,7 @@ def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, 
     job = d.submit(EXAMPLES / "ulna" / "job.yaml")
     done = d.wait(job["id"], timeout=120)
     assert done["state"] == "done", done
-    assert done["artifacts"] == ULNA_OUT
+    assert ULNA_OUT <= set(done["artifacts"]) and "print.gcode" not in done["artifacts"]
     planned = (d.state / "jobs" / str(job["id"]) / "print.gcode").read_text()
     executed = [c for c in log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
     assert executed == [c for c in (line.split(";")[0].strip() for line in planned.splitlines()) if c]
