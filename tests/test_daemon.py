@@ -36,10 +36,11 @@ ULNA_OUT = {GRID_JSON, GRID_NPZ, REPORT_JSON}
 
 
 def quick_job(tmp_path, **output):
-    """The ulna example without its preview (matplotlib takes longer than the plan), for
-    tests about the daemon rather than the plan."""
+    """The ulna example made cheap to plan (R = 16 mm, one region, no preview: 16 arxels),
+    for tests about the daemon rather than the plan."""
     job = yaml.safe_load((EXAMPLES / "ulna" / "job.yaml").read_text())
     job["mesh"] = str(EXAMPLES / "meshes" / "ulna.stl")
+    job["resolution"], job["regions"] = 16, job["regions"][:1]
     job["output"] = dict(job.get("output") or {}, preview=False, **output)
     path = tmp_path / "ulna" / "job.yaml"
     path.parent.mkdir(exist_ok=True)
@@ -957,8 +958,8 @@ def test_restart_after_a_crash_turns_the_heaters_off_on_a_board_that_does_not_re
 
 
 def test_plan_limits_set_on_the_daemon_reach_the_planner(daemon, tmp_path):
-    d = daemon(extra=["--max-leaves", "50"])  # the ulna example makes 97 arxels
+    d = daemon(extra=["--max-leaves", "10"])  # quick_job makes 16 arxels
     job = d.submit(quick_job(tmp_path), print_it=False)
     failed = d.wait(job["id"])
     assert failed["state"] == "failed" and "regions: " in failed["reason"], failed
-    assert "over the limit of 50" in failed["reason"] and str(d.state) not in failed["reason"]
+    assert "over the limit of 10" in failed["reason"] and str(d.state) not in failed["reason"]
