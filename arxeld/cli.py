@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import signal
 import sys
-import time
 from pathlib import Path
 
 import typer
@@ -14,6 +13,7 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 from rich.table import Table
 
 from . import gridjson
+from .daemon.ctl import register as register_daemon_commands
 from .errors import ArxelError, RunFailed
 from .job import load_job
 from .pluginmanager import describe, make_plugin_manager
@@ -192,58 +192,9 @@ def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
                         "commanded off where the port still worked")
 
 
-def _socket_option() -> Path:
-    return typer.Option(None, "--socket", help="the daemon's API socket [default: $ARXELD_SOCKET or the runtime dir]")
-
-
-@app.command()
-def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
-           print_it: bool = typer.Option(True, "--print/--no-print", help="print it once it is ready and the printer is free"),
-           wait: bool = typer.Option(False, "--wait", help="wait until the job ends and print its state"),
-           socket: Path = _socket_option()) -> None:
-    """Send a job to the arxeld daemon."""
-    from .daemon import client, paths
-    from .facts import FINAL_STATES as FINAL
-
-    sock = socket or paths.socket_path()
-    job = client.call(sock, "POST", "/jobs", client.upload_for(file) | {"print": print_it})
-    out.print(f"job {job['id']} {job['state']}: {job['name']}", highlight=False)
-    while wait and job["state"] not in FINAL:
-        time.sleep(0.5)
-        job = client.call(sock, "GET", f"/jobs/{job['id']}")
-    if wait:
-        out.print(f"job {job['id']} {job['state']}" + (f": {job['reason']}" if job.get("reason") else ""), highlight=False)
-        if job["state"] != "done":
-            raise typer.Exit(1)
-
-
-@app.command()
-def jobs(socket: Path = _socket_option()) -> None:
-    """List the daemon's jobs."""
-    from .daemon import client, paths
-
-    table = Table("id", "state", "name", "reason")
-    for job in client.call(socket or paths.socket_path(), "GET", "/jobs"):
-        table.add_row(str(job["id"]), job["state"], job["name"], job.get("reason") or "")
-    out.print(table)
-
-
-@app.command()
-def start(job_id: int, socket: Path = _socket_option()) -> None:
-    """Print a job that was submitted with --no-print or survived a restart."""
-    from .daemon import client, paths
-
-    job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/start", {})
-    out.print(f"job {job['id']} {job['state']}: prints when the printer is free", highlight=False)
-
-
-@app.command()
-def cancel(job_id: int, socket: Path = _socket_option()) -> None:
-    """Cancel a job: a running print stops and its heaters are turned off."""
-    from .daemon import client, paths
-
-    job = client.call(socket or paths.socket_path(), "POST", f"/jobs/{job_id}/cancel", {})
-    out.print(f"job {job['id']} {job['state']}", highlight=False)
+# The daemon's client commands (submit, jobs, status, start, cancel, pause, resume, estop, rm,
+# logs, artifacts) live beside the client.
+register_daemon_commands(app, out, err)
 
 
 @profiles_app.command("list")

@@ -18,7 +18,7 @@ from .geometry.nozzle import PLAN_MARGIN_MM
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Nozzle(_Strict):
@@ -109,6 +109,10 @@ class Temperatures(_Strict):
 class GcodeTemplates(_Strict):
     start: str = ""
     end: str = ""
+    # Sent when a print is paused and before it resumes (as OctoPrint's pause scripts):
+    # e.g. pause "G60 S0 / G91 / G1 Z10 / G90 / G1 X0 Y-120" parks, resume "G61 XYZ S0" returns.
+    pause: str = ""
+    resume: str = ""
 
 
 class Firmware(_Strict):
