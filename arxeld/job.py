@@ -154,8 +154,9 @@ Stages = create_model("Stages", __base__=_Strict, **{stage: (str | None, None) f
 class Job(_Strict):
     mesh: str
     units: Literal["mm", "cm", "m", "in"] = "mm"
-    scale: float = Field(1.0, gt=0)
-    resolution: float | None = Field(None, gt=0, description="arxel edge R in mm; default from the profile")
+    # Bounded so that no arithmetic on them overflows; the plan limits refuse grids long before.
+    scale: float = Field(1.0, gt=0, le=1e6)
+    resolution: float | None = Field(None, gt=0, le=1e6, description="arxel edge R in mm; default from the profile")
     profile: str = "generic-marlin-delta"
     defaults: Defaults = Defaults()
     regions: list[Region] = []

@@ -90,3 +90,11 @@ def test_a_grid_over_the_cell_limit_is_refused_before_allocating(tmp_path):
     assert line.startswith(f"error: {job}: scale: the base grid would have ") and "over the limit of 50,000,000" in line
     suggested = float(line.split("use scale: ")[1].split(" ")[0])
     assert 0 < suggested < 100000 and not (tmp_path / "out").exists()
+
+
+def test_an_absurd_scale_is_refused_by_the_schema(tmp_path):
+    job = tmp_path / "job.yaml"
+    job.write_text(f"mesh: {MESHES / 'ulna.stl'}\nunits: m\nscale: 1e300\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out", timeout=60)
+    assert result.returncode == 2 and result.stderr.strip().count("\n") == 0 and "Warning" not in result.stderr
+    assert result.stderr.startswith(f"error: {job}: scale: ") and "1000000" in result.stderr
