@@ -69,28 +69,31 @@ def arxel_grammar(job, grid, grammars):
 
 
 def _has_finer_above(grid) -> np.ndarray:
-    """Leaves whose top face carries a finer leaf (same base column, the floor above)."""
+    """Leaves whose top face carries a finer leaf: the coarser leaf right below each finer
+    leaf's corner, found per width by a sorted key lookup (no loop over leaves)."""
     leaves = grid.leaves
     level = leaves.level.astype(np.int64)
-    top = int(level.max()) if len(level) else 0
+    out = np.zeros(len(level), dtype=bool)
+    if len(level) == 0:
+        return out
+    top = int(level.max())
     ijk = grid.leaf_ijk() << (top - level)[:, None]
     width = np.ones(len(level), np.int64) << (top - level)
-    # A finer leaf's base cell column: flag the leaf directly below that finer leaf's origin.
-    fine = np.flatnonzero(width < width.max()) if len(width) else np.zeros(0, np.int64)
-    out = np.zeros(len(level), dtype=bool)
-    if len(fine) == 0:
-        return out
-    # Map each fine-unit cell to the leaf covering it via a dictionary of leaf origins per width.
-    cover = {}
-    for w in np.unique(width):
-        sel = np.flatnonzero(width == w)
-        cover[int(w)] = dict(zip(map(tuple, ijk[sel].tolist()), sel.tolist()))
+    dims = (np.asarray(grid.shape, dtype=np.int64) << top) + 1
+    fine = np.flatnonzero(width < width.max())
     probe = ijk[fine] - np.array([0, 0, 1])
-    for (x, y, z), f in zip(probe.tolist(), fine.tolist()):
-        for w, table in cover.items():
-            key = (x - x % w, y - y % w, z - z % w)
-            hit = table.get(key)
-            if hit is not None and w > width[f]:
-                out[hit] = True
-                break
+    for w in np.unique(width).tolist():
+        mine = np.flatnonzero(width == w)
+        keys = np.ravel_multi_index(ijk[mine].T, dims)
+        order = np.argsort(keys)
+        sel = fine[width[fine] < w]
+        if len(sel) == 0:
+            continue
+        p = probe[np.isin(fine, sel)]
+        ok = (p >= 0).all(axis=1)
+        p, sel = p[ok], sel[ok]
+        want = np.ravel_multi_index((p - p % w).T, dims)
+        at = np.clip(np.searchsorted(keys[order], want), 0, len(keys) - 1)
+        hit = keys[order][at] == want
+        out[mine[order][at[hit]]] = True
     return out
