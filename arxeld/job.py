@@ -38,11 +38,15 @@ def inside(path: Path, folder: Path) -> bool:
 
 
 def _existing_mesh(value: str, info: ValidationInfo) -> str:
+    return _existing_file(value, info, MESH_SUFFIXES, "mesh")
+
+
+def _existing_file(value: str, info: ValidationInfo, suffixes: tuple[str, ...], what: str) -> str:
     context = info.context or {}
     base, confine = context.get("base_dir"), context.get("confine_to")
     path = Path(value) if base is None or Path(value).is_absolute() else Path(base) / value
-    if Path(value).suffix.lower() not in MESH_SUFFIXES:
-        raise ValueError(f"'{value}' is not a mesh format arxeld reads; use one of {', '.join(MESH_SUFFIXES)}")
+    if Path(value).suffix.lower() not in suffixes:
+        raise ValueError(f"'{value}' is not a {what} format arxeld reads; use one of {', '.join(suffixes)}")
     if confine is not None:
         # Checked before existence, with one message either way: a refusal must not tell
         # whether a file outside the upload exists.
@@ -50,7 +54,7 @@ def _existing_mesh(value: str, info: ValidationInfo) -> str:
             raise ValueError(f"'{value}' is not a file of this job's upload; the daemon opens only uploaded files")
         return value
     if base is not None and not path.is_file():
-        raise ValueError(f"mesh file '{path}' not found; paths are relative to the job file")
+        raise ValueError(f"{what} file '{path}' not found; paths are relative to the job file")
     return value
 
 
@@ -113,6 +117,28 @@ class Region(_Strict):
         return next(k for k in ("sphere", "box", "spline", "mesh") if getattr(self, k) is not None)
 
 
+class DensityField(_Strict):
+    """A scalar field sampled at arxel centres and mapped linearly to density: ``low`` and
+    below gives 0, ``high`` and above gives 1. The file is CSV (or .npy) with one row per
+    sample, ``x, y, z, value``, in the mesh file's frame and units (a header row is allowed).
+    It sets the density of arxels outside every region that gives its own."""
+
+    path: str
+    low: float
+    high: float
+
+    @field_validator("path")
+    @classmethod
+    def _exists(cls, v: str, info: ValidationInfo) -> str:
+        return _existing_file(v, info, (".csv", ".npy"), "field")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if not self.high > self.low:
+            raise ValueError("density_field.high must be above density_field.low")
+        return self
+
+
 class Defaults(_Strict):
     """Attributes of arxels outside every region."""
 
@@ -161,6 +187,7 @@ class Job(_Strict):
     defaults: Defaults = Defaults()
     regions: list[Region] = []
     supports: bool = Field(True, description="support arxels under overhangs, down to the bed")
+    density_field: DensityField | None = None
     grammar: Grammar = Grammar()
     budget: Budget = Budget()
     output: Output = Output()

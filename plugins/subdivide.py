@@ -20,7 +20,7 @@ import numpy as np
 
 from arxeld.errors import ArxelError
 from arxeld.geometry.inside import inside_cells
-from arxeld.geometry.regions import region_mask
+from arxeld.geometry.regions import read_field, region_mask, sample_field
 from arxeld.grid import Leaves, new_fields
 from arxeld.hookspecs import hookimpl
 
@@ -158,6 +158,15 @@ def arxel_subdivide(job, grid):
         fields[name][:] = table[lookup]
     grid.leaves = Leaves(base=base.astype(np.int64), level=lvl.astype(np.int8), index=index.astype(np.int64),
                          fields=fields)
+    spec = job.job.density_field
+    if spec is not None:
+        # Arxels outside every region that sets a density take the field's, at their centre.
+        own = np.array([r.density is not None for r in regions] + [True, False])[lookup]
+        take = np.flatnonzero(~own)
+        pts, values = read_field(job.resolve(spec.path), job_file=job.path)
+        centres_mesh = (grid.leaf_centres()[take] + grid.origin_mm) / job.job.mm_per_unit
+        fields["density"][take] = np.clip((sample_field(centres_mesh, pts, values) - spec.low)
+                                          / (spec.high - spec.low), 0.0, 1.0)
     grid.regions = region_names
     grid.materials = materials
     grid.info["subdivide"] = {

@@ -98,3 +98,41 @@ def test_an_absurd_scale_is_refused_by_the_schema(tmp_path):
     result = run_cli("plan", job, "--out", tmp_path / "out", timeout=60)
     assert result.returncode == 2 and result.stderr.strip().count("\n") == 0 and "Warning" not in result.stderr
     assert result.stderr.startswith(f"error: {job}: scale: ") and "1000000" in result.stderr
+
+
+def test_a_density_field_from_a_file_sets_density_where_no_region_does(tmp_path):
+    trimesh.creation.box(extents=(40.0, 40.0, 16.0)).export(tmp_path / "box.stl")
+    # A "stress" field rising along y, sampled on a 2 mm lattice in the mesh's own frame.
+    g = np.arange(-20.0, 20.01, 2.0)
+    x, y, z = np.meshgrid(g, g, np.arange(-8.0, 8.01, 2.0), indexing="ij")
+    rows = np.stack([x.ravel(), y.ravel(), z.ravel(), (y.ravel() + 20) * 2.5], axis=1)  # 0 .. 100
+    np.savetxt(tmp_path / "stress.csv", rows, delimiter=",", header="x,y,z,value", comments="")
+    job = tmp_path / "job.yaml"
+    job.write_text("mesh: box.stl\nresolution: 8\ndensity_field: {path: stress.csv, low: 0, high: 100}\n"
+                   "regions:\n  - {name: fixed, box: {min: [-20, -20, -8], max: [-12, 20, 8]}, level: 0, density: 0.9}\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    arxels = json.loads((tmp_path / "out" / "grid.json").read_text())["arxels"]
+    free = [a for a in arxels if a["region"] is None]
+    assert free and all(a["region"] != "fixed" for a in free)
+    # Each arxel's density is the field at its centre, mapped linearly: y from 0 to 40 mm.
+    for a in free:
+        expected = np.clip(a["centre"][1] * 2.5 / 100, 0, 1)
+        assert abs(a["density"] - expected) < 0.03, a
+    assert {a["density"] for a in arxels if a["region"] == "fixed"} == {0.9}
+    low = [a["shape"] for a in free if a["centre"][1] < 10]
+    high = [a["shape"] for a in free if a["centre"][1] > 30]
+    assert np.mean(high) > np.mean(low)  # denser shapes where the field is high
+
+
+def test_a_bad_density_field_is_one_line(tmp_path):
+    trimesh.creation.box(extents=(16.0, 16.0, 8.0)).export(tmp_path / "box.stl")
+    (tmp_path / "f.csv").write_text("1,2,3\n")
+    job = tmp_path / "job.yaml"
+    job.write_text("mesh: box.stl\nresolution: 8\ndensity_field: {path: f.csv, low: 0, high: 1}\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "density_field.path" in result.stderr and "rows of 4 numbers" in result.stderr
+    job.write_text("mesh: box.stl\nresolution: 8\ndensity_field: {path: f.csv, low: 1, high: 1}\n")
+    result = run_cli("plan", job, "--out", tmp_path / "out")
+    assert result.returncode == 2 and "high must be above" in result.stderr

@@ -203,6 +203,8 @@ def bundle(file: Path, print_it: bool = True, name: str | None = None, report: P
                 region["mesh"]["path"] = attach(region["mesh"]["path"])
         if data.get("profile") and data["profile"] not in builtin_names():
             data["profile"] = attach(data["profile"])
+        if isinstance(data.get("density_field"), dict):
+            data["density_field"]["path"] = attach(data["density_field"]["path"])
         _add(tar, "job.yaml", yaml.safe_dump(data, sort_keys=False).encode())
     return out
 

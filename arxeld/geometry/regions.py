@@ -65,3 +65,34 @@ def region_mask(region: Region, index: int, job: LoadedJob, grid: Grid, flat: np
     closed = mesh.is_watertight and mesh.is_winding_consistent
     inside, _ = inside_cells(mesh.triangles - grid.origin_mm, grid.resolution_mm, grid.shape, closed)
     return inside.ravel()[flat]
+
+
+def read_field(path, key: str = "density_field.path", job_file=None) -> tuple[np.ndarray, np.ndarray]:
+    """A scalar field file: (points (n, 3), values (n,)) from CSV or .npy rows ``x, y, z, value``."""
+    from ..errors import ArxelError
+
+    try:
+        if str(path).lower().endswith(".npy"):
+            rows = np.load(path, allow_pickle=False)
+        else:
+            rows = np.genfromtxt(path, delimiter=",", dtype=np.float64, invalid_raise=True)
+            if rows.ndim == 2 and len(rows) and np.isnan(rows[0]).all():
+                rows = rows[1:]  # a header row
+    except (OSError, ValueError) as exc:
+        raise ArxelError(job_file, key, f"cannot read the field file ({exc})",
+                         "write rows of x, y, z, value, comma separated") from None
+    rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
+    if rows.ndim != 2 or rows.shape[1] != 4 or len(rows) == 0:
+        raise ArxelError(job_file, key, f"the field has shape {rows.shape}, not rows of 4 numbers",
+                         "write rows of x, y, z, value")
+    if not np.isfinite(rows).all():
+        raise ArxelError(job_file, key, "the field has a value that is not a finite number",
+                         "remove NaN and infinite values")
+    return rows[:, :3], rows[:, 3]
+
+
+def sample_field(points_mesh: np.ndarray, field_points: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The value of the nearest field sample at each point (same frame and units)."""
+    from scipy.spatial import cKDTree
+
+    return values[cKDTree(field_points).query(points_mesh)[1]]
