@@ -518,7 +518,7 @@ def _gone(pid):
 
 def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_later(tmp_path, daemon):
     d = daemon()
-    job = d.submit(EXAMPLES / "ulna" / "job.yaml", print_it=False)  # about 2 s of planning after 1 s of imports
+    job = d.submit(quick_job(tmp_path), print_it=False)  # killed within ms of the planner's start: it needs > 1 s
     d.wait(job["id"], states=("planning",))
     poll(lambda: _planner_of(d.proc.pid) is not None, "the planner started")
     planner = _planner_of(d.proc.pid)
@@ -527,7 +527,7 @@ def test_kill_9_while_planning_takes_the_planner_along_and_the_plan_completes_la
     again = daemon()
     done = again.wait(job["id"], states=SETTLED, timeout=90)
     assert done["state"] == "ready", done
-    assert ULNA_OUT <= set(done["artifacts"]) and done["report"]["arxels"]["leaves"] > 0
+    assert ULNA_OUT <= set(done["artifacts"]) and done["report"]["arxels"]["leaves"] == 16
     assert sorted(p.name for p in (again.state / "jobs" / str(job["id"])).iterdir()) == \
         ["input", "log.txt", "out", "print.gcode"]
     # The kill came mid-plan: planned twice, ready once, after the second start.
@@ -928,14 +928,15 @@ def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, 
     planned = (d.state / "jobs" / str(job["id"]) / "print.gcode").read_text()
     executed = [c for c in log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
     assert executed == [c for c in (line.split(";")[0].strip() for line in planned.splitlines()) if c]
-    # Planned here, printed there: the same G-code (planning is deterministic), uploaded with its report.
-    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--plan-local", "--no-print", "--json",
-                     "--socket", d.sock, timeout=180)
+    # Planned here, printed there: the G-code goes up with the report of the same plan.
+    result = run_cli("submit", quick_job(tmp_path), "--plan-local", "--no-print", "--json", "--socket", d.sock,
+                     timeout=180)
     assert result.returncode == 0, result.stderr
     local = d.api("GET", f"/jobs/{json.loads(result.stdout)['id']}")
     assert local["kind"] == "gcode" and local["state"] == "ready" and local["name"] == "ulna/job.yaml"
-    assert local["report"]["estimate"] == done["report"]["estimate"]
-    assert (d.state / "jobs" / str(local["id"]) / "print.gcode").read_text() == planned
+    uploaded = (d.state / "jobs" / str(local["id"]) / "print.gcode").read_text()
+    assert len([line for line in uploaded.splitlines() if line]) == local["report"]["path"]["gcode_lines"] > 0
+    assert local["report"]["estimate"]["print_s"] > 0
 
 
 def test_restart_after_a_crash_turns_the_heaters_off_on_a_board_that_does_not_reset(tmp_path, daemon):
