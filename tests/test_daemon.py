@@ -153,22 +153,6 @@ def daemon(tmp_path):
         d.stop()
 
 
-def test_submit_plans_the_ulna_in_the_daemon(daemon, tmp_path):
-    d = daemon()
-    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--no-print", "--socket", d.sock)
-    assert result.returncode == 0, result.stderr
-    job = d.wait(1, states=SETTLED)
-    assert job["state"] == "ready", job
-    assert ULNA_OUT <= set(job["artifacts"]) and "print.gcode" not in job["artifacts"]
-    assert (d.state / "jobs" / "1" / "print.gcode").is_file()  # the plan's G-code became the job's
-    assert job["report"]["audit"]["collisions"] == 0 and job["report"]["arxels"]["by_level"]["1"] > 0
-    # The daemon works on uploaded copies under its own state directory.
-    inputs = sorted(p.name for p in (d.state / "jobs" / "1" / "input").iterdir())
-    assert inputs == ["f0-ulna.stl", "job.yaml"]
-    assert "../meshes" not in (d.state / "jobs" / "1" / "input" / "job.yaml").read_text()
-    assert (d.state / "arxeld.sqlite3").is_file()
-
-
 def test_api_socket_is_group_only(daemon):
     d = daemon()
     assert stat.S_IMODE(os.stat(d.run).st_mode) == 0o750
@@ -918,14 +902,21 @@ def test_plan_local_without_gcode_refuses_before_uploading(daemon, tmp_path):
 HOST_COMMANDS = ("M105", "M110", "M115", "M155")  # the link's own lines, not the job's
 
 
-def test_planned_ulna_prints_every_line_of_its_gcode_once(daemon, mock_printer, tmp_path):
+def test_submit_plans_the_ulna_in_the_daemon_and_prints_every_line_once(daemon, mock_printer, tmp_path):
     tty, log = mock_printer
     d = daemon(printer=tty)
-    job = d.submit(EXAMPLES / "ulna" / "job.yaml")
-    done = d.wait(job["id"], timeout=120)
+    result = run_cli("submit", EXAMPLES / "ulna" / "job.yaml", "--socket", d.sock)
+    assert result.returncode == 0, result.stderr
+    done = d.wait(1, timeout=120)
     assert done["state"] == "done", done
     assert ULNA_OUT <= set(done["artifacts"]) and "print.gcode" not in done["artifacts"]
-    planned = (d.state / "jobs" / str(job["id"]) / "print.gcode").read_text()
+    assert done["report"]["audit"]["collisions"] == 0 and done["report"]["arxels"]["by_level"]["1"] > 0
+    # The daemon works on uploaded copies under its own state directory.
+    assert sorted(p.name for p in (d.state / "jobs" / "1" / "input").iterdir()) == ["f0-ulna.stl", "job.yaml"]
+    assert "../meshes" not in (d.state / "jobs" / "1" / "input" / "job.yaml").read_text()
+    assert (d.state / "arxeld.sqlite3").is_file()
+    # The plan's G-code became the job's, and the mock ran each of its commands once, in order.
+    planned = (d.state / "jobs" / "1" / "print.gcode").read_text()
     executed = [c for c in log.read_text().splitlines() if not c.startswith(HOST_COMMANDS)]
     assert executed == [c for c in (line.split(";")[0].strip() for line in planned.splitlines()) if c]
     # Planned here, printed there: the G-code goes up with the report of the same plan.
