@@ -96,7 +96,7 @@ class Finding:
     detail: str
 
 
-def audit(text: str, profile, limit: int = 1000, chunk: int = 20_000) -> tuple[Replay, list[Finding]]:
+def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000) -> tuple[Replay, list[Finding]]:
     """Replay ``text`` and list collisions, unsupported extruding strokes and positions
     outside the build volume, each with its line number (at most ``limit`` of each kind)."""
     rp = replay(text)
