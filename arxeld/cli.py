@@ -84,8 +84,6 @@ def audit(gcode: Path = typer.Argument(..., help="the G-code file to check"),
           as_json: bool = typer.Option(False, "--json", help="print the findings as JSON")) -> None:
     """Replay G-code against the nozzle model: collisions, floating strokes, positions outside
     the build volume, each with its line number. Exit 0 only when clean."""
-    import json
-
     from .gcode.audit import audit as run_audit
 
     if not gcode.is_file():
