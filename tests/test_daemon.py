@@ -720,8 +720,8 @@ def test_estop_sends_m112_and_fails_the_job(tmp_path, daemon):
         assert result.returncode == 0 and "M112" in result.stdout, result.stderr
         ended = d.wait(job["id"])
         assert ended["state"] == "failed" and "emergency stop" in ended["reason"]
-        # With its emergency parser the mock halts as the M112 bytes arrive (M112 does not enter
-        # its log of executed commands), so the log stops growing. A running mock logs a move
+        # With its emergency parser the mock halts as the M112 bytes arrive, records the kill,
+        # and its log stops growing. A running mock logs a move
         # every 0.2 s: once it has been quiet for two moves, four more moves' worth shows the halt.
         def quiet_for(seconds):
             before = len(log.read_text().splitlines())
@@ -730,6 +730,7 @@ def test_estop_sends_m112_and_fails_the_job(tmp_path, daemon):
 
         poll(lambda: quiet_for(0.4), "the mock stopped running moves")
         assert quiet_for(0.8) and len(log.read_text().splitlines()) < 100
+        assert "M112" in log.read_text().split()  # the mock recorded the kill it acted on
         assert "emergency stop" in run_cli("logs", job["id"], "--socket", d.sock).stdout
         with pytest.raises(ArxelError, match="nothing is printing"):
             d.api("POST", "/printer/estop", {})
