@@ -27,12 +27,14 @@ grammar_app = typer.Typer(no_args_is_help=True, help="Inspect the registered sha
 app.add_typer(grammar_app, name="grammar")
 out = Console(soft_wrap=True)
 err = Console(stderr=True, soft_wrap=True)
+JSON = typer.Option(False, "--json", help="print JSON for scripts")
 
 
 @app.command()
 def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
-         out_dir: Path = typer.Option(None, "--out", "-o", help="output folder [default: out/ beside the job]"),
-         no_entry_points: bool = typer.Option(False, "--no-entry-points", help="load only built-in plugins")) -> None:
+         out_dir: Path = typer.Option(None, "--out", "-o", help="output folder (default: out/ beside the job)"),
+         no_entry_points: bool = typer.Option(False, "--no-entry-points", help="load only built-in plugins"),
+         as_json: bool = typer.Option(False, "--json", help="print report.json instead of the summary")) -> None:
     """Run the pipeline offline (no daemon, no printer): grid.json, report.json, print.gcode."""
     from .pipeline import run
 
@@ -46,6 +48,8 @@ def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
                      progress=lambda step, done, steps: bar.update(task, completed=done, total=steps, description=step))
     for w in report.get("warnings", []):
         err.print(f"[yellow]warning:[/] {w}", highlight=False)
+    if as_json:
+        return out.print_json(data=report)
     a = report.get("arxels", {})
     skipped = [s for s, v in report["stages"].items() if "skipped" in v]
     out.print(f"planned {a.get('base_inside', 0)} of {a.get('base_cells', 0)} base cells into "
@@ -109,7 +113,7 @@ def audit(gcode: Path = typer.Argument(..., help="the G-code file to check"),
 
 
 @grammar_app.command("list")
-def grammar_list(as_json: bool = typer.Option(False, "--json", help="print JSON"),
+def grammar_list(as_json: bool = JSON,
                  cone: float = typer.Option(45.0, "--cone", help="cone half-angle the grammars are checked against"),
                  no_entry_points: bool = typer.Option(False, "--no-entry-points", help="load only built-in plugins")) -> None:
     """List registered grammars and, per configuration, its length, density, opacity, entry and exit."""
@@ -129,10 +133,14 @@ def grammar_list(as_json: bool = typer.Option(False, "--json", help="print JSON"
 
 
 @app.command()
-def plugins(no_entry_points: bool = typer.Option(False, "--no-entry-points", help="load only built-in plugins")) -> None:
+def plugins(no_entry_points: bool = typer.Option(False, "--no-entry-points", help="load only built-in plugins"),
+            as_json: bool = JSON) -> None:
     """List loaded plugins and the hooks each implements."""
+    rows = describe(make_plugin_manager(entry_points=not no_entry_points))
+    if as_json:
+        return out.print_json(data=rows)
     table = Table("plugin", "source", "hooks")
-    for row in describe(make_plugin_manager(entry_points=not no_entry_points)):
+    for row in rows:
         table.add_row(row["name"], row["source"], ", ".join(row["hooks"]))
     out.print(table)
 
@@ -148,10 +156,11 @@ def schema(name: str = typer.Argument("grid", help="which schema: grid")) -> Non
 @app.command()
 def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
          port: str = typer.Option(..., "--port", "-p", help="serial device or pyserial URL (/dev/ttyACM0, socket://, mock://)"),
-         baud: int = typer.Option(None, "--baud", "-b", help="baud rate [default: the profile's]"),
+         baud: int = typer.Option(None, "--baud", "-b", help="baud rate (default: the profile's)"),
          profile: str = typer.Option("generic-marlin-delta", "--profile", help="printer profile: RX buffer, baud"),
          flow: str = typer.Option("auto", "--flow", help="auto | rx_bytes | stop_and_wait"),
-         ok_timeout: float = typer.Option(4.0, "--ok-timeout", help="seconds without a reply before poking with M105")) -> None:
+         ok_timeout: float = typer.Option(4.0, "--ok-timeout", help="seconds without a reply before poking with M105"),
+         as_json: bool = typer.Option(False, "--json", help="print the result as JSON")) -> None:
     """Stream a G-code file straight to a port, without the daemon (bring-up and debugging)."""
     from .gcode.lines import commands as gcode_commands
     from .gcode.protocol import LinkSettings
@@ -180,8 +189,13 @@ def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
             signal.signal(signal.SIGINT, previous)
     link.port.close()
     s = result.stats
-    out.print(f"{result.lines} lines in {result.seconds:.2f} s ({result.lines / max(result.seconds, 1e-9):.0f} lines/s), "
-              f"{s.resent} resent, {s.resend_requests} resend requests, {s.timeouts} timeouts", highlight=False)
+    if as_json:
+        out.print_json(data={"lines": result.lines, "seconds": round(result.seconds, 3), "finished": result.finished,
+                             "cancelled": link.cancelled, "reason": result.reason, "resent": s.resent,
+                             "resend_requests": s.resend_requests, "timeouts": s.timeouts})
+    else:
+        out.print(f"{result.lines} lines in {result.seconds:.2f} s ({result.lines / max(result.seconds, 1e-9):.0f} lines/s), "
+                  f"{s.resent} resent, {s.resend_requests} resend requests, {s.timeouts} timeouts", highlight=False)
     if link.cancelled:
         err.print("cancelled: no further lines were sent and the heaters were commanded off", highlight=False)
         raise typer.Exit(130)
@@ -196,25 +210,32 @@ register_daemon_commands(app, out, err)
 
 
 @profiles_app.command("list")
-def profiles_list() -> None:
+def profiles_list(as_json: bool = JSON) -> None:
     """List the built-in printer profiles."""
+    rows = [{"name": name, "description": load_profile(name).description} for name in builtin_names()]
+    if as_json:
+        return out.print_json(data=rows)
     table = Table("name", "description")
-    for name in builtin_names():
-        table.add_row(name, load_profile(name).description)
+    for row in rows:
+        table.add_row(row["name"], row["description"])
     out.print(table)
 
 
 @profiles_app.command("show")
-def profiles_show(name: str) -> None:
-    """Print a profile with every default filled in."""
-    profile = load_profile(name, base_dir=Path.cwd(), key="NAME")
-    out.print(yaml.safe_dump(profile.model_dump(), sort_keys=False), end="", highlight=False)
+def profiles_show(name: str, as_json: bool = JSON) -> None:
+    """Print a profile with every default filled in (YAML, or JSON with --json)."""
+    profile = load_profile(name, base_dir=Path.cwd(), key="NAME").model_dump(mode="json")
+    if as_json:
+        return out.print_json(data=profile)
+    out.print(yaml.safe_dump(profile, sort_keys=False), end="", highlight=False)
 
 
 @profiles_app.command("validate")
-def profiles_validate(path: Path) -> None:
+def profiles_validate(path: Path, as_json: bool = JSON) -> None:
     """Check a profile file; exits 2 with the key and the fix if it is wrong."""
     profile = load_profile(str(path), base_dir=Path.cwd(), key="PATH")
+    if as_json:
+        return out.print_json(data={"path": str(path), "ok": True, "name": profile.name})
     out.print(f"{path}: ok ({profile.name})", highlight=False)
 
 

@@ -10,9 +10,9 @@ EXAMPLES = ROOT / "examples"
 MESHES = EXAMPLES / "meshes"
 
 
-def run_cli(*args, cwd=None, timeout=120):
-    """Run arxelctl in a real subprocess, as a user would."""
-    env = dict(os.environ, COLUMNS="200")
+def run_cli(*args, cwd=None, timeout=120, env=None):
+    """Run arxelctl in a real subprocess, as a user would (``env`` adds to the environment)."""
+    env = dict(os.environ, COLUMNS="200", **(env or {}))
     return subprocess.run([sys.executable, "-m", "arxeld.cli", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, timeout=timeout, env=env)
 

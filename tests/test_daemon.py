@@ -782,6 +782,16 @@ def test_tcp_listener_needs_the_token(tmp_path, daemon):
     result = run_cli("jobs", "--url", f"http://127.0.0.1:{port}", "--token", "nope")
     assert result.returncode == 2 and "--token" in result.stderr and "Traceback" not in result.stderr
     assert len(d.api("GET", "/jobs")) == 2  # the Unix socket needs no token
+    url = f"http://127.0.0.1:{port}"
+    glob = run_cli("--url", url, "--token", token, "jobs", "--json")  # global options, as the README shows
+    assert glob.returncode == 0 and [j["id"] for j in json.loads(glob.stdout)] == [1, 2], glob.stderr
+    from_env = run_cli("jobs", "--json", env={"ARXELD_URL": url, "ARXELD_TOKEN": token})
+    assert from_env.returncode == 0 and len(json.loads(from_env.stdout)) == 2, from_env.stderr
+    wrong = run_cli("--url", url, "--token", "nope", "jobs")
+    assert wrong.returncode == 2 and "--token" in wrong.stderr
+    # a socket typed on the line wins over a URL (with a wrong token) left in the environment
+    typed = run_cli("--socket", d.sock, "jobs", "--json", env={"ARXELD_URL": url, "ARXELD_TOKEN": "nope"})
+    assert typed.returncode == 0 and len(json.loads(typed.stdout)) == 2, typed.stderr
 
 
 def test_follow_exit_codes_for_done_failed_and_ctrl_c(tmp_path, daemon):

@@ -53,11 +53,12 @@ def test_plan_ulna_example_writes_grid_and_report(tmp_path):
 def test_wrong_units_warn_without_failing(tmp_path):
     job = tmp_path / "job.yaml"
     job.write_text(f"mesh: {MESHES / 'metacarpal3.stl'}\nunits: mm\nresolution: 4\n")
-    result = run_cli("plan", job, "--out", tmp_path / "out")
+    result = run_cli("plan", job, "--out", tmp_path / "out", "--json")
     assert result.returncode == 0, result.stderr
     assert "warning:" in result.stderr and "set units: m" in result.stderr
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert any("set units: m" in w for w in report["warnings"])
+    assert json.loads(result.stdout) == report  # --json prints the report, and only it, on stdout
 
 
 def test_inside_out_mesh_is_flipped(tmp_path):

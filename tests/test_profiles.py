@@ -1,3 +1,5 @@
+import json
+
 import yaml
 
 from arxeld.profile import Profile, builtin_names, load_profile
@@ -33,3 +35,16 @@ def test_cli_profiles_list_show_validate(tmp_path):
     good.write_text(shown.stdout.replace("cone_half_angle_deg: 45.0", "cone_half_angle_deg: 95"))
     bad = run_cli("profiles", "validate", good)
     assert bad.returncode == 2 and "nozzle.cone_half_angle_deg" in bad.stderr and "less than 90" in bad.stderr
+
+
+def test_cli_profiles_and_plugins_answer_json(tmp_path):
+    listed = json.loads(run_cli("profiles", "list", "--json").stdout)
+    assert {p["name"] for p in listed} == set(builtin_names())
+    shown = json.loads(run_cli("profiles", "show", "anycubic-kossel", "--json").stdout)
+    assert shown == load_profile("anycubic-kossel").model_dump(mode="json")
+    good = tmp_path / "mine.yaml"
+    good.write_text(yaml.safe_dump(shown))
+    assert json.loads(run_cli("profiles", "validate", good, "--json").stdout) == {
+        "path": str(good), "ok": True, "name": shown["name"]}
+    plugins = json.loads(run_cli("plugins", "--no-entry-points", "--json").stdout)
+    assert {p["name"] for p in plugins} >= {"arxeld.plugins.discretise", "arxeld.plugins.toolpath"}

@@ -711,33 +711,33 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
 
 @app.command()
-def main_command(config_file: Path = typer.Option(None, "--config", help=f"settings in YAML [default: {DEFAULT_PATH} "
-                                                  "if it exists]; flags override it"),
+def main_command(config_file: Path = typer.Option(None, "--config", help=f"settings in YAML (default: {DEFAULT_PATH} "
+                                                  "if it exists); flags override it"),
                  printer: str = typer.Option(None, "--printer", envvar="ARXELD_PRINTER",
                                              help="serial device or pyserial URL of the printer"),
-                 baud: int = typer.Option(None, "--baud", min=1, help="[default: the profile's firmware.baud]"),
+                 baud: int = typer.Option(None, "--baud", min=1, help="(default: the profile's firmware.baud)"),
                  profile: str = typer.Option(None, "--profile", envvar="ARXELD_PROFILE",
-                                             help="printer profile [default: generic-marlin-delta]"),
-                 state_dir: Path = typer.Option(None, "--state-dir", help="[default: $STATE_DIRECTORY or XDG state]"),
+                                             help="printer profile (default: generic-marlin-delta)"),
+                 state_dir: Path = typer.Option(None, "--state-dir", help="(default: $STATE_DIRECTORY or XDG state)"),
                  runtime_dir: Path = typer.Option(None, "--runtime-dir",
-                                                  help="[default: $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/arxeld, "
-                                                       "else run/ in the state directory]"),
+                                                  help="(default: $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/arxeld, "
+                                                       "else run/ in the state directory)"),
                  listen: str = typer.Option(None, "--listen", help="HOST:PORT: also serve the API over TCP, "
                                             "to clients that send the token"),
                  token_file: Path = typer.Option(None, "--token-file", help="the TCP listener's token (mode 0600)"),
                  max_cells: int = typer.Option(None, "--max-cells", min=1,
                                                help=f"largest base grid a plan may allocate, nx·ny·nz "
-                                                    f"[default: {PlanLimits.max_cells}]"),
+                                                    f"(default: {PlanLimits.max_cells})"),
                  max_leaves: int = typer.Option(None, "--max-leaves", min=1,
                                                 help=f"most arxels a plan may have after subdivision "
-                                                     f"[default: {PlanLimits.max_leaves}]"),
+                                                     f"(default: {PlanLimits.max_leaves})"),
                  max_connections: int = typer.Option(None, "--max-connections", min=1,
                                                      help="open API connections; at the cap the oldest idle one is "
-                                                          f"closed [default: {ServerLimits.max_connections}]"),
+                                                          f"closed (default: {ServerLimits.max_connections})"),
                  request_timeout: float = typer.Option(None, "--request-timeout", min=0.1,
                                                        help="seconds a client has to send a request's head (and to "
                                                             "keep its body moving) "
-                                                            f"[default: {ServerLimits.header_timeout_s}]")) -> None:
+                                                            f"(default: {ServerLimits.header_timeout_s})")) -> None:
     """Run the arxeld host daemon: job queue, planner and printer link, API on a Unix socket."""
     flags = {"printer": printer, "baud": baud, "profile": profile, "state_dir": state_dir, "runtime_dir": runtime_dir,
              "listen": listen, "token_file": token_file, "max_cells": max_cells, "max_leaves": max_leaves,

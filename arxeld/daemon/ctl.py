@@ -1,13 +1,15 @@
 """The ``arxelctl`` commands that talk to the daemon: submit, jobs, status, controls, files.
 
 They live here, beside the client, and ``arxeld/cli.py`` registers them, so that the
-daemon's client side changes in one place. Every command takes ``--socket`` (or ``--url``
-with ``--token`` for a TCP listener) and ``--json``, which prints the daemon's JSON answer
-for scripts instead of a table.
+daemon's client side changes in one place. ``--socket``, ``--url`` and ``--token`` (or
+``ARXELD_SOCKET``, ``ARXELD_URL``, ``ARXELD_TOKEN``) choose the daemon: globally, as
+``arxelctl --url URL --token T jobs``, or after the command, which wins. Every command takes
+``--json``, which prints the daemon's JSON answer for scripts instead of a table.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import tempfile
 import time
@@ -25,16 +27,26 @@ from . import client, paths
 
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,120}$", re.ASCII)
 
-SOCKET = typer.Option(None, "--socket", help="the daemon's API socket [default: $ARXELD_SOCKET or the runtime dir]")
-URL = typer.Option(None, "--url", envvar="ARXELD_URL", help="http://HOST:PORT of the daemon's TCP listener")
-TOKEN = typer.Option(None, "--token", envvar="ARXELD_TOKEN", help="the TCP listener's token")
+_SOCKET_HELP = "the daemon's API socket (default: $ARXELD_SOCKET or the runtime dir)"
+_URL_HELP = "http://HOST:PORT of the daemon's TCP listener (default: $ARXELD_URL, else the socket)"
+_TOKEN_HELP = "the TCP listener's token (default: $ARXELD_TOKEN)"
+SOCKET = typer.Option(None, "--socket", help=_SOCKET_HELP)
+URL = typer.Option(None, "--url", help=_URL_HELP)
+TOKEN = typer.Option(None, "--token", help=_TOKEN_HELP)
 JSON = typer.Option(False, "--json", help="print the daemon's answer as JSON")
 
 
-def where(socket: Path | None, url: str | None, token: str | None) -> client.Target:
-    """The daemon to talk to: ``--url`` (with its token) if given, else the Unix socket."""
+def where(ctx: typer.Context, socket: Path | None, url: str | None, token: str | None) -> client.Target:
+    """The daemon to talk to: the command's own ``--socket``/``--url``, else the global ones,
+    else ``$ARXELD_URL``, else the Unix socket (``$ARXELD_SOCKET`` or the runtime dir), so
+    that a socket typed on the line wins over a URL left in the environment."""
+    glob = ctx.find_root().params
+    if not (socket or url):
+        socket, url = glob.get("socket"), glob.get("url")
+    if not (socket or url):
+        url = os.environ.get("ARXELD_URL") or None
     if url:
-        return client.Target(url=url, token=token)
+        return client.Target(url=url, token=token or glob.get("token") or os.environ.get("ARXELD_TOKEN"))
     return client.Target(socket=socket or paths.socket_path())
 
 
@@ -52,6 +64,11 @@ def progress_text(progress: dict | None) -> str:
 def register(app: typer.Typer, out: Console, err: Console) -> None:
     """Add the daemon commands to ``app``."""
 
+    @app.callback()
+    def choose_daemon(socket: Path = SOCKET,
+                      url: str = URL, token: str = TOKEN) -> None:
+        """Global options: which daemon the daemon commands talk to (``where`` reads them)."""
+
     def show(data: Any, as_json: bool, text: str) -> None:
         if as_json:
             out.print_json(data=data)
@@ -59,7 +76,7 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
             out.print(text, highlight=False)
 
     @app.command()
-    def submit(file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
+    def submit(ctx: typer.Context, file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
                print_it: bool = typer.Option(True, "--print/--no-print",
                                              help="print it once it is ready and the printer is free"),
                wait: bool = typer.Option(False, "--wait", help="wait until the job ends and print its state"),
@@ -69,7 +86,7 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
                                                "and report (a laptop plans faster than a Pi)"),
                socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """Send a job to the arxeld daemon."""
-        target = where(socket, url, token)
+        target = where(ctx, socket, url, token)
         if plan_local:
             job = _submit_planned_here(target, file, print_it, err)
         else:
@@ -84,9 +101,9 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
             raise typer.Exit(1)
 
     @app.command()
-    def jobs(socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def jobs(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """List the daemon's jobs, with the progress of a running print."""
-        listed = client.call(where(socket, url, token), "GET", "/jobs")
+        listed = client.call(where(ctx, socket, url, token), "GET", "/jobs")
         if as_json:
             return out.print_json(data=listed)
         table = Table("id", "state", "name", "progress", "reason")
@@ -96,9 +113,9 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
         out.print(table)
 
     @app.command()
-    def status(socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def status(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """The printer link, firmware, temperatures with targets and the running job."""
-        st = client.call(where(socket, url, token), "GET", "/status")
+        st = client.call(where(ctx, socket, url, token), "GET", "/status")
         if as_json:
             return out.print_json(data=st)
         link = st.get("link") or {}
@@ -117,9 +134,9 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
         out.print("\n".join(lines), highlight=False)
 
     def control(action: str, help_text: str, done: str) -> None:
-        def command(job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN,
+        def command(ctx: typer.Context, job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN,
                     as_json: bool = JSON) -> None:
-            job = client.call(where(socket, url, token), "POST", f"/jobs/{job_id}/{action}", {})
+            job = client.call(where(ctx, socket, url, token), "POST", f"/jobs/{job_id}/{action}", {})
             show(job, as_json, f"job {job['id']} {job['state']}{done}")
 
         command.__doc__ = help_text
@@ -132,28 +149,28 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
     control("resume", "Resume a paused print from the line after the last one sent.", ", resumed")
 
     @app.command()
-    def estop(socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def estop(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """Emergency stop: M112 out of band, heaters off; the job fails and the firmware needs a reset."""
-        st = client.call(where(socket, url, token), "POST", "/printer/estop", {})
+        st = client.call(where(ctx, socket, url, token), "POST", "/printer/estop", {})
         show(st, as_json, "emergency stop sent (M112, heaters off); reset the printer before the next job")
 
     @app.command()
-    def rm(job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def rm(ctx: typer.Context, job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """Remove a finished job and its files from the daemon."""
-        answer = client.call(where(socket, url, token), "DELETE", f"/jobs/{job_id}")
+        answer = client.call(where(ctx, socket, url, token), "DELETE", f"/jobs/{job_id}")
         show(answer, as_json, f"job {job_id} removed")
 
     @app.command()
-    def logs(job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def logs(ctx: typer.Context, job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """Print a job's log: its state changes and what the firmware said."""
-        answer = client.call(where(socket, url, token), "GET", f"/jobs/{job_id}/log")
+        answer = client.call(where(ctx, socket, url, token), "GET", f"/jobs/{job_id}/log")
         show(answer, as_json, answer["log"].rstrip("\n"))
 
     @app.command()
-    def artifacts(job_id: int, out_dir: Path = typer.Option(..., "--out", "-o", help="folder to download into"),
+    def artifacts(ctx: typer.Context, job_id: int, out_dir: Path = typer.Option(..., "--out", "-o", help="folder to download into"),
                   socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """Download a job's files: its job.yaml and meshes, grid.json, report.json, print.gcode, preview.png."""
-        target = where(socket, url, token)
+        target = where(ctx, socket, url, token)
         files = client.call(target, "GET", f"/jobs/{job_id}/artifacts")
         out_dir.mkdir(parents=True, exist_ok=True)
         for name in files:
