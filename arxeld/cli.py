@@ -14,7 +14,7 @@ from rich.table import Table
 
 from . import gridjson
 from .daemon.ctl import register as register_daemon_commands
-from .errors import ArxelError, RunFailed
+from .errors import ArxelError, CancelToken, RunFailed
 from .job import load_job
 from .pluginmanager import describe, make_plugin_manager
 from .profile import builtin_names, load_profile
@@ -41,11 +41,22 @@ def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
     job = load_job(job_file)
     out_dir = out_dir or job.dir / "out"
     pm = make_plugin_manager(entry_points=not no_entry_points)
-    with Progress(TextColumn("{task.description:<12}"), BarColumn(), TaskProgressColumn(),
-                  TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as bar:
-        task = bar.add_task("plan", total=None)
-        report = run(job, pm, out_dir,
-                     progress=lambda step, done, steps: bar.update(task, completed=done, total=steps, description=step))
+    cancel = CancelToken()
+
+    def interrupted(*_) -> None:  # the first Ctrl-C stops at the next check; a second one at once
+        if cancel:
+            raise KeyboardInterrupt
+        cancel.set("interrupted (Ctrl-C)")
+
+    previous = signal.signal(signal.SIGINT, interrupted)
+    try:
+        with Progress(TextColumn("{task.description:<12}"), BarColumn(), TaskProgressColumn(),
+                      TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as bar:
+            task = bar.add_task("plan", total=None)
+            report = run(job, pm, out_dir, cancel=cancel, progress=lambda step, done, steps: bar.update(
+                task, completed=done, total=steps, description=step))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     for w in report.get("warnings", []):
         err.print(f"[yellow]warning:[/] {w}", highlight=False)
     if as_json:

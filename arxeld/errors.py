@@ -38,6 +38,31 @@ class RunFailed(ArxelError):
     exit_code = 1
 
 
+class Cancelled(ArxelError):
+    """The user stopped the run (Ctrl-C, a cancel from another thread); 130 as after SIGINT."""
+
+    exit_code = 130
+
+
+class CancelToken:
+    """Passed to every stage: another thread or a signal handler calls ``set``, and the
+    stage calls ``check`` where it can stop cleanly (between chunks, every few hundred solver
+    steps), which raises :class:`Cancelled`. Cheap enough to check often: one flag read."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+
+    def set(self, reason: str = "cancelled") -> None:
+        self.reason = self.reason or reason
+
+    def __bool__(self) -> bool:
+        return self.reason is not None
+
+    def check(self) -> None:
+        if self.reason is not None:
+            raise Cancelled(None, None, self.reason, "nothing was written; plan again to get a result")
+
+
 class ConfigError(ArxelError):
     """Several problems found in one file; each keeps its own line."""
 

@@ -3,8 +3,11 @@
 Each stage takes the grid the previous stage returned and returns it changed (or a new
 one). The runner chooses one plugin per stage before it starts (``resolve_stages``), calls
 only that one and names it in the report. Every stage hook may also take ``progress``, a
-callable ``progress(done, total)`` for long work; a hookimpl that does not list it is not
-passed it.
+callable ``progress(done, total)`` for long work, and ``cancel``, an
+:class:`arxeld.errors.CancelToken` whose ``check()`` raises ``Cancelled`` once the user
+stopped the run; call it between chunks of long work. ``progress`` checks it too, so a
+stage that reports progress is cancellable without more. A hookimpl that does not list an
+argument is not passed it.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
 @hookspec(firstresult=True)
-def arxel_discretise(job, progress):
+def arxel_discretise(job, progress, cancel):
     """Load ``job``'s mesh and build the base grid.
 
     ``job`` is a :class:`arxeld.job.LoadedJob`. Return a :class:`arxeld.grid.Grid` whose
@@ -26,7 +29,7 @@ def arxel_discretise(job, progress):
 
 
 @hookspec(firstresult=True)
-def arxel_subdivide(job, grid, progress):
+def arxel_subdivide(job, grid, progress, cancel):
     """Split base arxels that lie in interesting areas into 8^level children.
 
     Return the grid with ``grid.leaves`` set: a linear octree of every inside arxel, each
@@ -35,7 +38,7 @@ def arxel_subdivide(job, grid, progress):
 
 
 @hookspec(firstresult=True)
-def arxel_grammar(job, grid, grammars, progress):
+def arxel_grammar(job, grid, grammars, progress, cancel):
     """Give each leaf one of the 24 shapes (6 configurations × 4 rotations about Z).
 
     ``grammars`` maps names to what ``arxel_register_grammars`` collected. Return the grid
@@ -44,7 +47,7 @@ def arxel_grammar(job, grid, grammars, progress):
 
 
 @hookspec(firstresult=True)
-def arxel_solve(job, grid, progress):
+def arxel_solve(job, grid, progress, cancel):
     """Order and orient leaves so that the nozzle never hits what is already printed.
 
     Return the grid with the ``order`` leaf field set, or raise ArxelError when no
@@ -53,7 +56,7 @@ def arxel_solve(job, grid, progress):
 
 
 @hookspec(firstresult=True)
-def arxel_budget(job, grid, progress):
+def arxel_budget(job, grid, progress, cancel):
     """Fit the total printed length under the job's material budget.
 
     Return the grid with shapes of less interesting arxels simplified as needed.
@@ -61,7 +64,7 @@ def arxel_budget(job, grid, progress):
 
 
 @hookspec(firstresult=True)
-def arxel_toolpath(job, grid, out_dir, progress):
+def arxel_toolpath(job, grid, out_dir, progress, cancel):
     """Write spatial-printing G-code for the ordered grid into ``out_dir``.
 
     The file is ``out_dir / arxeld.facts.PRINT_GCODE``, which the runner, the report and the

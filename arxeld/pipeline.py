@@ -10,7 +10,7 @@ from typing import Callable
 import numpy as np
 import pluggy
 
-from .errors import ArxelError
+from .errors import ArxelError, CancelToken
 from .design.grammar import validate as validate_grammar
 from .facts import ARTIFACTS, GRID_JSON, GRID_NPZ, REPORT_JSON, STAGES
 from .gridjson import write_grid_json, write_grid_npz
@@ -20,8 +20,8 @@ from .pluginmanager import resolve_stages
 Progress = Callable[[str, int, int], None]
 
 
-def _stage_args(stage: str, job: LoadedJob, grid, out_dir: Path, grammars: dict, progress) -> dict:
-    args = {"job": job, "progress": progress}
+def _stage_args(stage: str, job: LoadedJob, grid, out_dir: Path, grammars: dict, progress, cancel) -> dict:
+    args = {"job": job, "progress": progress, "cancel": cancel}
     if stage != "discretise":
         args["grid"] = grid
     if stage == "grammar":
@@ -45,19 +45,41 @@ def collect_grammars(pm: pluggy.PluginManager, cone_half_angle_deg: float) -> di
 
 
 def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progress | None = None,
-        allow_import: bool = True) -> dict:
+        allow_import: bool = True, cancel: CancelToken | None = None) -> dict:
     """Run every stage that some plugin implements; return the report that was written.
 
     ``allow_import=False`` (the daemon) lets ``stages:`` name only installed plugins.
+    ``cancel`` stops the run at the stages' next check (raising ``Cancelled``). A run that
+    does not complete, cancelled or failed, leaves none of its artifacts behind.
     """
     chosen = resolve_stages(pm, job.job.stages.model_dump(exclude_none=True), job.path, allow_import)
     for name in ARTIFACTS:  # an earlier plan's files must not pass for this one's
         (out_dir / name).unlink(missing_ok=True)
+    try:
+        return _run(job, chosen, pm, out_dir, progress, cancel if cancel is not None else CancelToken())
+    except BaseException:
+        for name in ARTIFACTS:
+            (out_dir / name).unlink(missing_ok=True)
+        raise
+
+
+def _run(job: LoadedJob, chosen: dict, pm: pluggy.PluginManager, out_dir: Path, progress: Progress | None,
+         cancel: CancelToken) -> dict:
     grammars = collect_grammars(pm, job.profile.nozzle.cone_half_angle_deg)
     stages: dict[str, dict] = {}
     grid = None
     steps = len(STAGES) + 1  # the stages, then writing grid.json
+
+    def within(step: str, start: int) -> Callable[[float, float], None]:
+        """A step's ``progress(done, total)``: overall progress, and a cancellation point."""
+        def report(done: float, total: float) -> None:
+            cancel.check()
+            if progress:
+                progress(step, start + done / max(total, 1), steps)
+        return report
+
     for i, stage in enumerate(STAGES):
+        cancel.check()
         if progress:
             progress(stage, i, steps)
         if chosen[stage] is None:
@@ -69,19 +91,17 @@ def run(job: LoadedJob, pm: pluggy.PluginManager, out_dir: Path, progress: Progr
         if stage == "toolpath":  # the first stage that writes; a plan refused earlier leaves nothing
             out_dir.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        within = (lambda done, total, i=i, stage=stage: progress(stage, i + done / max(total, 1), steps)) \
-            if progress else (lambda done, total: None)
-        result = caller(**_stage_args(stage, job, grid, out_dir, grammars, within))
+        result = caller(**_stage_args(stage, job, grid, out_dir, grammars, within(stage, i), cancel))
         if result is None:
             raise ArxelError(job.path, f"stages.{stage}", f"the {stage} plugin returned no grid",
                              "fix the plugin: stage hooks must return the grid")
         grid = result
         stages[stage] = {"seconds": round(time.perf_counter() - t0, 6), "plugin": name}
+    cancel.check()
     report = build_report(job, grid, stages)
     out_dir.mkdir(parents=True, exist_ok=True)
     if job.job.output.grid_json and grid is not None and grid.leaves is not None:
-        on_chunk = (lambda done, total: progress(GRID_JSON, len(STAGES) + done / total, steps)) if progress else None
-        write_grid_json(grid, out_dir / GRID_JSON, progress=on_chunk)
+        write_grid_json(grid, out_dir / GRID_JSON, progress=within(GRID_JSON, len(STAGES)))
         write_grid_npz(grid, out_dir / GRID_NPZ)
     if job.job.output.report_json:
         _write_json(out_dir / REPORT_JSON, report)

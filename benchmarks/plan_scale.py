@@ -71,7 +71,7 @@ def main() -> None:
     per_scale3 = 30.0  # calibrated below
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        probe = run(10.0, work)
+        probe = run(10.0, work, gcode=False)  # only counts arxels
         per_scale3 = probe["leaves"] / 1000.0
         rows = []
         for target in args.sizes:

@@ -10,7 +10,7 @@ from arxeld.hookspecs import hookimpl
 
 
 @hookimpl
-def arxel_budget(job, grid):
+def arxel_budget(job, grid, cancel):
     fields = grid.leaves.fields
     sr = (fields["shape"].astype(np.int64) * 4 + fields["rotation"].astype(np.int64) // 90)
     material = Material(grid, job.profile)
@@ -26,7 +26,7 @@ def arxel_budget(job, grid):
     if limit_fil is not None and filament > limit_fil:
         fitter = Fitter(grid.solve[1], sr)
         eligible = np.ones(len(sr), bool) if budget.allow_interesting else grid.leaves.level == 0
-        filament, swaps = fit(grid, fitter, material, limit_fil, eligible, budget.seed)
+        filament, swaps = fit(grid, fitter, material, limit_fil, eligible, budget.seed, cancel)
         sr = np.array(fitter.sr, dtype=np.int64)
         path, filament = material.of(sr)
         fields["shape"][:] = sr // 4

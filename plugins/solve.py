@@ -56,11 +56,11 @@ def _reranked(grid, layout: Layout, tables: PairTables) -> tuple[list, list, np.
 
 
 @hookimpl
-def arxel_solve(job, grid, progress):
+def arxel_solve(job, grid, progress, cancel):
     layout, relations = plan_relations(job, grid)
     ranked, fallback, classes = _reranked(grid, layout, relations.tables)
     try:
-        sol = solve(layout, relations, ranked, classes, fallback, progress=progress)
+        sol = solve(layout, relations, ranked, classes, fallback, progress=progress, cancel=cancel)
     except Unsolvable as exc:
         raise unsolvable_error(job.path, grid, exc) from None
     fields = grid.leaves.fields

@@ -45,7 +45,7 @@ def _below(occupied: np.ndarray, axis: int) -> np.ndarray:
     return out & ~occupied
 
 
-def _children_inside(grid, base_ijk: np.ndarray, level: int, chunk: int = 64) -> np.ndarray:
+def _children_inside(grid, base_ijk: np.ndarray, level: int, cancel, chunk: int = 64) -> np.ndarray:
     """For base cells ``base_ijk`` refined to ``level``: (cells, 8^level) child centre inside.
 
     The inside test runs on the box of each run of ``chunk`` cells (consecutive flat
@@ -57,6 +57,7 @@ def _children_inside(grid, base_ijk: np.ndarray, level: int, chunk: int = 64) ->
     offsets = _child_offsets(level)
     res = grid.resolution_mm / s
     for a in range(0, len(base_ijk), chunk):
+        cancel.check()
         part = base_ijk[a:a + chunk]
         lo, hi = part.min(axis=0), part.max(axis=0) + 1
         shape = tuple(int(v) for v in (hi - lo) * s)
@@ -67,7 +68,7 @@ def _children_inside(grid, base_ijk: np.ndarray, level: int, chunk: int = 64) ->
 
 
 @hookimpl
-def arxel_subdivide(job, grid):
+def arxel_subdivide(job, grid, cancel):
     regions = job.job.regions
     nx, ny, nz = grid.shape
     all_centres = grid.base_centres()
@@ -105,7 +106,7 @@ def arxel_subdivide(job, grid):
     for lv in np.unique(level_all[candidates]).tolist():  # at most MAX_LEVEL + 1 iterations
         pick = level_all[candidates] == lv
         sel, ijk = candidates[pick], base_ijk_all[pick]
-        keep = inside_flat[sel][:, None] if lv == 0 else _children_inside(grid, ijk, lv)
+        keep = inside_flat[sel][:, None] if lv == 0 else _children_inside(grid, ijk, lv, cancel)
         groups.append((lv, sel, ijk, keep))
     holds = np.zeros(grid.inside.size, dtype=bool)
     for _, sel, _, keep in groups:

@@ -15,7 +15,7 @@ from arxeld.hookspecs import hookimpl
 
 
 @hookimpl
-def arxel_toolpath(job, grid, out_dir):
+def arxel_toolpath(job, grid, out_dir, cancel):
     if not job.job.output.gcode:
         return grid
     if len(grid.leaves) == 0:
@@ -30,7 +30,7 @@ def arxel_toolpath(job, grid, out_dir):
                          f"firmware's {profile.firmware.max_cmd_size}",
                          "raise firmware.max_cmd_size in the profile if the firmware allows it")
     # Audit before anything is written: a plan that fails it leaves no G-code to print.
-    replayed, findings = audit(text, profile)
+    replayed, findings = audit(text, profile, cancel=cancel)
     counts = {"collisions": sum(f.kind == "collision" for f in findings),
               "floating": sum(f.kind == "floating" for f in findings),
               "outside": sum(f.kind == "outside" for f in findings)}

@@ -137,3 +137,74 @@ def test_a_bad_density_field_is_one_line(tmp_path):
     job.write_text("mesh: box.stl\nresolution: 8\ndensity_field: {path: f.csv, low: 1, high: 1}\n")
     result = run_cli("plan", job, "--out", tmp_path / "out")
     assert result.returncode == 2 and "high must be above" in result.stderr
+
+
+def test_a_cancelled_plan_stops_inside_the_stage_and_leaves_no_artifacts(tmp_path):
+    from arxeld.errors import CancelToken, Cancelled
+    from arxeld.facts import ARTIFACTS, STAGES
+    from arxeld.job import load_job
+    from arxeld.pipeline import run
+    from arxeld.pluginmanager import make_plugin_manager
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "grid.json").write_text("{}")  # an earlier plan's file must not survive either
+    cancel, seen = CancelToken(), []
+
+    def progress(stage, done, steps):
+        seen.append((stage, done))
+        if stage == "solve" and done > STAGES.index("solve"):  # a report from inside the solver
+            cancel.set("stopped by the test")
+
+    try:
+        run(load_job(EXAMPLES / "ulna" / "job.yaml"), make_plugin_manager(entry_points=False), out,
+            progress=progress, cancel=cancel)
+    except Cancelled as exc:
+        assert exc.exit_code == 130 and "stopped by the test" in str(exc)
+    else:
+        raise AssertionError("the plan ran to the end")
+    assert seen[-1][0] == "solve" and "budget" not in {s for s, _ in seen}
+    assert not any((out / name).exists() for name in ARTIFACTS)
+
+
+def test_the_audit_checks_the_token_between_chunks():
+    from arxeld.errors import CancelToken, Cancelled
+    from arxeld.gcode.audit import audit
+    from arxeld.profile import load_profile
+
+    profile, text = load_profile("generic-marlin-delta"), "G28\nG1 Z1 F600\nG1 X1 E1\nG1 Y1 E2\nG1 X0 E3\n"
+    audit(text, profile, chunk=1, cancel=CancelToken())  # an unset token lets it run through
+    stop = CancelToken()
+    stop.set("stop")
+    try:
+        audit(text, profile, chunk=1, cancel=stop)
+    except Cancelled:
+        return
+    raise AssertionError("the audit ignored the token")
+
+
+def test_ctrl_c_stops_arxelctl_plan_with_130_and_writes_nothing(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    profile = yaml.safe_load((EXAMPLES.parent / "profiles" / "generic-marlin-delta.yaml").read_text())
+    profile["machine"] = {"kind": "delta", "build_radius_mm": 5000.0, "build_height_mm": 5000.0}
+    (tmp_path / "big.yaml").write_text(yaml.safe_dump(profile))
+    job = tmp_path / "job.yaml"  # about 30,000 arxels: half a minute or more with its G-code
+    job.write_text(yaml.safe_dump({"mesh": str(MESHES / "metacarpal3.stl"), "units": "m", "scale": 10,
+                                   "profile": "big.yaml"}))
+    proc = subprocess.Popen([sys.executable, "-m", "arxeld.cli", "plan", str(job), "--out", str(tmp_path / "out")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    assert proc.poll() is None, proc.communicate()
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "interrupted (Ctrl-C)" in stderr and "Traceback" not in stderr
+    assert time.monotonic() - t0 < 20  # stopped at a check, not at the end
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -5,6 +5,7 @@ import pytest
 import trimesh
 import yaml
 
+from arxeld.errors import CancelToken
 from arxeld.job import load_job
 from arxeld.pipeline import run
 from arxeld.pluginmanager import make_plugin_manager
@@ -44,8 +45,8 @@ def _plan(job, tmp_path):
 
 def _grid(job):
     pm = make_plugin_manager(entry_points=False)
-    grid = pm.hook.arxel_discretise(job=job, progress=None)
-    return pm.hook.arxel_subdivide(job=job, grid=grid, progress=None)
+    grid = pm.hook.arxel_discretise(job=job, progress=None, cancel=CancelToken())
+    return pm.hook.arxel_subdivide(job=job, grid=grid, progress=None, cancel=CancelToken())
 
 
 @pytest.mark.parametrize("level", [0, 1, 2])

@@ -12,7 +12,7 @@ import trimesh
 import bruteforce as bf
 from arxeld.design.grammar import KINDS
 from arxeld.design.toolpath import TRAVEL, build
-from arxeld.errors import ArxelError
+from arxeld.errors import ArxelError, CancelToken
 from arxeld.gcode.audit import audit
 from arxeld.gcode.estimate import move_seconds, print_seconds
 from arxeld.gcode.audit import replay
@@ -29,11 +29,11 @@ PROFILE = "generic-marlin-delta"
 def _stages_by_hand(job, pm):
     """The grid the built-in stages make for ``job`` (discretise to budget)."""
     grammars = collect_grammars(pm, job.profile.nozzle.cone_half_angle_deg)
-    grid = pm.hook.arxel_discretise(job=job, progress=None)
-    grid = pm.hook.arxel_subdivide(job=job, grid=grid, progress=None)
-    grid = pm.hook.arxel_grammar(job=job, grid=grid, grammars=grammars, progress=None)
-    grid = pm.hook.arxel_solve(job=job, grid=grid, progress=None)
-    return pm.hook.arxel_budget(job=job, grid=grid, progress=None)
+    grid = pm.hook.arxel_discretise(job=job, progress=None, cancel=CancelToken())
+    grid = pm.hook.arxel_subdivide(job=job, grid=grid, progress=None, cancel=CancelToken())
+    grid = pm.hook.arxel_grammar(job=job, grid=grid, grammars=grammars, progress=None, cancel=CancelToken())
+    grid = pm.hook.arxel_solve(job=job, grid=grid, progress=None, cancel=CancelToken())
+    return pm.hook.arxel_budget(job=job, grid=grid, progress=None, cancel=CancelToken())
 
 
 @pytest.fixture(scope="module")

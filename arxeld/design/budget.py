@@ -86,9 +86,10 @@ class Fitter:
 
 
 def fit(grid, fitter: Fitter, material: Material, limit_filament_mm: float, eligible: np.ndarray,
-        seed: int) -> tuple[float, int]:
+        seed: int, cancel) -> tuple[float, int]:
     """Swap eligible leaves (in a seeded random order) to shapes that use less filament until
-    the total is at most ``limit_filament_mm``; return the filament reached and the swaps."""
+    the total is at most ``limit_filament_mm``; return the filament reached and the swaps.
+    ``cancel`` is checked every 4096 leaves."""
     fil, edge_of = material.filament, material.edge_of
     total = material.of(np.array(fitter.sr))[1]
     swaps = 0
@@ -97,7 +98,9 @@ def fit(grid, fitter: Fitter, material: Material, limit_filament_mm: float, elig
     progress = True
     while total > limit_filament_mm and progress:
         progress = False
-        for leaf in rng.permutation(np.flatnonzero(eligible)).tolist():
+        for i, leaf in enumerate(rng.permutation(np.flatnonzero(eligible)).tolist()):
+            if i % 4096 == 0:
+                cancel.check()
             cur, j = fitter.sr[leaf], edge_of[leaf]
             lighter = sorted((s for s in ranked[classes[leaf]] if fil[s, j] < fil[cur, j] - 1e-12),
                              key=lambda s: -fil[s, j])

@@ -278,7 +278,7 @@ class Unsolvable(Exception):
 
 def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_class: np.ndarray,
           fallback: list[list[int]], progress=None, max_backtracks: int | None = None,
-          stuck_after: int = 64) -> Solution:
+          stuck_after: int = 64, cancel=None) -> Solution:
     """Assign a shape to every leaf in print order so that no leaf hits another or floats.
 
     ``ranked[c]`` lists the candidate shapes of class ``c`` best fit first; ``leaf_class``
@@ -292,6 +292,7 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
     within ``stuck_after`` backjumps, the leaves from its earliest culprit to it give up
     their design order for ``fallback`` (per class, the shapes that leave neighbours most
     room first), and the search resumes from there: fidelity is spent only where printing needs it.
+    ``cancel.check()`` runs with each progress report and every 1024 backjumps.
     """
     n = len(layout.order)
     R = relations
@@ -360,6 +361,8 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
         target = max(culprits, default=-1)
         backtracks += 1
         stuck += 1
+        if cancel is not None and backtracks % 1024 == 0:
+            cancel.check()
         if target < 0 or backtracks > limit:
             raise Unsolvable(*first_failure)
         band = range(min(culprits), k + 1)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..errors import CancelToken
 from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves
 
 _COMMAND = re.compile(r"\s*([GM]\d+)")
@@ -96,9 +97,11 @@ class Finding:
     detail: str
 
 
-def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000) -> tuple[Replay, list[Finding]]:
+def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
+          cancel: CancelToken | None = None) -> tuple[Replay, list[Finding]]:
     """Replay ``text`` and list collisions, unsupported extruding strokes and positions
-    outside the build volume, each with its line number (at most ``limit`` of each kind)."""
+    outside the build volume, each with its line number (at most ``limit`` of each kind).
+    ``cancel`` is checked before each chunk."""
     rp = replay(text)
     findings: list[Finding] = []
     m = profile.machine
@@ -129,6 +132,8 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000) -> tuple[Re
     prev_printed = np.concatenate([[False], s_ext[:-1]])
     active = Samples(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
     for a in range(0, len(s_start), chunk):
+        if cancel is not None:
+            cancel.check()
         b = min(a + chunk, len(s_start))
         tips = sample_moves(s_start[a:b], s_end[a:b], first_move=a)
         mine = a + np.flatnonzero(s_ext[a:b])
