@@ -90,6 +90,8 @@ class Grid:
     fallback: list[list[int]] | None = None  # per class: shapes that leave neighbours most room first
     leaf_class: np.ndarray | None = None  # (n,) class of each leaf
     solve: tuple | None = None  # (layout, relations) of the solve stage, which the budget re-checks with
+    templates: object | None = None  # arxeld.design.wire.Templates: commanded strokes per (shape, edge)
+    strokes: object | None = None  # arxeld.design.wire.LeafStrokes: every leaf's placed strokes (toolpath)
     regions: list[str] = field(default_factory=list)
     materials: list[str] = field(default_factory=list)
     info: dict = field(default_factory=dict)  # facts for report.json, keyed by section

@@ -88,11 +88,17 @@ def write_grid_json(grid: Grid, path: Path, chunk: int = 100_000, progress=None)
 
 
 def write_grid_npz(grid: Grid, path: Path) -> None:
-    """The grid as compressed arrays: base, level, index and every registered field."""
+    """The grid as compressed arrays: base, level, index and every registered field, and,
+    after a toolpath, every leaf's commanded strokes: the leaf at print position i owns
+    ``stroke_points[stroke_pptr[i]:stroke_pptr[i + 1]]`` (grid frame, mm), leaf row
+    ``stroke_rows[i]``, with ``stroke_kind`` per segment (``arxeld.design.grammar.KINDS``)."""
     leaves = grid.leaves
     meta = {"resolution_mm": grid.resolution_mm, "origin_mm": [float(v) for v in grid.origin_mm],
             "shape": list(grid.shape), "regions": grid.regions, "materials": grid.materials}
+    st = grid.strokes  # the placed strokes, once a toolpath was made (arxeld.design.wire.LeafStrokes)
+    strokes = {} if st is None else {"stroke_rows": st.rows, "stroke_pptr": st.pptr, "stroke_points": st.points,
+                                     "stroke_kind": st.kind}
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), base=leaves.base, level=leaves.level,
-                        index=leaves.index, **{f"field_{k}": v for k, v in leaves.fields.items()})
+                        index=leaves.index, **{f"field_{k}": v for k, v in leaves.fields.items()}, **strokes)
     tmp.replace(path)

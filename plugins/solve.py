@@ -15,6 +15,7 @@ import numpy as np
 
 from arxeld.design.solver import (Layout, PairTables, Relations, Unsolvable, neighbour_pairs, solve,
                                   unsolvable_error)
+from arxeld.design.wire import Templates
 from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
 from arxeld.hookspecs import hookimpl
 
@@ -25,7 +26,8 @@ def plan_relations(job, grid) -> tuple[Layout, Relations]:
     """The layout and the neighbour relations a grid is solved (and budgeted) with."""
     nozzle = Nozzle.from_profile(job.profile, margin=PLAN_MARGIN_MM)
     layout = Layout.of(grid)
-    tables = PairTables(grid.grammar, job.profile.wire, nozzle, layout.unit_mm, sorted(set(layout.width.tolist())))
+    tables = PairTables(Templates.of(grid, job.profile.wire), nozzle, layout.unit_mm,
+                        sorted(set(layout.width.tolist())))
     pairs = neighbour_pairs(layout, grid.shape, nozzle.reach, tables.pad_mm)
     return layout, Relations(layout, pairs, tables)
 

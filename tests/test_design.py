@@ -14,7 +14,7 @@ import yaml
 
 import bruteforce as bf
 from arxeld.design.grammar import BASIC, N_SHAPES, ROTATIONS, rotate, validate
-from arxeld.design.wire import commanded
+from arxeld.design.wire import Templates, commanded
 from arxeld.errors import ArxelError
 from arxeld.hookspecs import hookimpl
 from arxeld.job import load_job
@@ -482,7 +482,7 @@ def test_shapes_the_solver_accepts_do_not_hit_themselves(size, basic):
     from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
 
     profile = load_profile("generic-marlin-delta")
-    tables = PairTables(basic, profile.wire, Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM), size, [1])
+    tables = PairTables(Templates(basic, profile.wire), Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM), size, [1])
     tool = bf.Tool.of(profile)
     accepted = [sr for sr in range(24) if tables.self_ok[1] >> sr & 1]
     assert 0 in accepted  # the post always stands
@@ -503,7 +503,7 @@ def test_pair_tables_agree_with_brute_force(basic):
 
     profile = load_profile("generic-marlin-delta")
     w = 8.0
-    tables = PairTables(basic, profile.wire, Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM), w, [1])
+    tables = PairTables(Templates(basic, profile.wire), Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM), w, [1])
     tool = bf.Tool.of(profile)
     rng = np.random.default_rng(11)
     checked, bad = 0, []

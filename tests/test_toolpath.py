@@ -12,6 +12,7 @@ import trimesh
 import bruteforce as bf
 from arxeld.design.grammar import KINDS
 from arxeld.design.toolpath import TRAVEL, build
+from arxeld.design.wire import LeafStrokes, Templates, commanded
 from arxeld.errors import ArxelError, CancelToken
 from arxeld.gcode.audit import audit
 from arxeld.gcode.estimate import move_seconds, print_seconds
@@ -59,6 +60,27 @@ def motion_lines(text):
             words = code.split()
             out.append((n, words[0], {w[0]: float(w[1:]) for w in words[1:]}))
     return out
+
+
+# --- the leaves' placed strokes ----------------------------------------------------------------
+
+def test_leaf_strokes_hold_each_leafs_commanded_strokes_in_print_order(box):
+    """Offsets plus one segment array, filled per (shape, edge): checked leaf by leaf against
+    ``commanded`` placed at the leaf's corner, and against grid.npz."""
+    grid, wire = box["grid"], box["profile"].wire
+    st = LeafStrokes.of(grid, Templates(grid.grammar, wire))
+    f = grid.leaves.fields
+    assert np.array_equal(f["order"][st.rows], np.arange(len(st.rows)))
+    sizes, corners = grid.leaf_sizes(), grid.leaf_ijk() * grid.leaf_sizes()[:, None]
+    for i, leaf in enumerate(st.rows.tolist()):
+        want = commanded(grid.grammar.shapes[int(f["shape"][leaf]) * 4 + int(f["rotation"][leaf]) // 90] * sizes[leaf],
+                         wire)
+        assert np.allclose(st.points[st.pptr[i]:st.pptr[i + 1]], want.points + corners[leaf])
+        assert np.array_equal(st.kind[st.sptr[i]:st.sptr[i + 1]], want.kind)
+        assert np.array_equal(st.flow[st.sptr[i]:st.sptr[i + 1]], want.flow)
+    npz = np.load(box["dir"] / "out" / "grid.npz")
+    assert np.array_equal(npz["stroke_pptr"], st.pptr) and np.array_equal(npz["stroke_points"], st.points)
+    assert np.array_equal(npz["stroke_rows"], st.rows) and np.array_equal(npz["stroke_kind"], st.kind)
 
 
 # --- G-code against the toolpath ---------------------------------------------------------------

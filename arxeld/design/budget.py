@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .wire import commanded
+from .wire import Templates
 
 
 def mass_g(profile, filament_mm: float) -> float:
@@ -40,9 +40,10 @@ class Material:
         n = len(grid.grammar.shapes)
         self.path = np.zeros((n, len(self.edges)))
         self.filament = np.zeros((n, len(self.edges)))
+        templates = Templates.of(grid, profile.wire)
         for j, edge in enumerate(self.edges):
             for s in range(n):
-                st = commanded(grid.grammar.shapes[s] * edge, profile.wire)
+                st = templates(s, edge)
                 seg = np.linalg.norm(np.diff(st.points, axis=0), axis=1)
                 self.path[s, j] = seg.sum()
                 self.filament[s, j] = (seg * per_mm * flows[st.kind] * st.flow).sum()

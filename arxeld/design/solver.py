@@ -27,8 +27,8 @@ from ..errors import ArxelError
 from scipy.spatial import cKDTree
 
 from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves
-from .grammar import N_SHAPES, Grammar
-from .wire import commanded
+from .grammar import N_SHAPES
+from .wire import Templates
 
 
 
@@ -108,19 +108,18 @@ def neighbour_pairs(layout: Layout, grid_shape: tuple[int, int, int], reach_mm: 
 class PairTables:
     """Per-shape commanded samples per level, and the lazily built relation tables."""
 
-    def __init__(self, grammar: Grammar, wire, nozzle: Nozzle, unit_mm: float, widths):
+    def __init__(self, templates: Templates, nozzle: Nozzle, unit_mm: float, widths):
         self.nozzle = nozzle
         self.unit_mm = unit_mm
         # width (fine units) -> per sr: (Samples, entry, exit, strokes, first and last directions)
         self.shapes: dict[int, list] = {}
         for w in widths:
-            size = w * unit_mm
             per = []
             for sr in range(N_SHAPES):
-                pts = commanded(grammar.shapes[sr] * size, wire).points
-                pts = pts[merge_collinear(pts)]
+                t = templates(sr, w * unit_mm)
+                pts = t.points[merge_collinear(t.points)]
                 smp = sample_moves(pts[:-1], pts[1:])
-                per.append((smp, pts[0], pts[-1], len(pts) - 1, unit(pts[1] - pts[0]), unit(pts[-1] - pts[-2])))
+                per.append((smp, pts[0], pts[-1], len(pts) - 1, t.entry_dir, t.exit_dir))
             self.shapes[w] = per
         self._tables: dict[tuple, tuple[list[int], list[int], list[int]]] = {}
         # How far any commanded point leaves its own cube, at any width (plus a hair).
@@ -194,10 +193,6 @@ def _stack(per_shape: list, shift, first: bool):
         ids.append(smp.move + offset)
         offset += n_moves
     return tuple(np.concatenate(x) for x in (pts, sr_of, flag, starts, ends, ids))
-
-
-def unit(v: np.ndarray) -> np.ndarray:
-    return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
 def chains(exit_point, exit_dir, entry_point, entry_dir) -> np.ndarray:

@@ -1,7 +1,7 @@
 """From a solved grid to spatial-printing G-code: one continuous path wherever shapes chain.
 
-Leaves are walked in solved order; each shape's commanded strokes (``wire.commanded``) are
-placed at the leaf, the object centred on the bed at the delta's origin with its lowest
+Leaves are taken in solved order with their placed commanded strokes (``wire.LeafStrokes``,
+from the same templates the solver proved), the object centred on the bed at the delta's origin with its lowest
 floor on the bed. Where a leaf's entry is the previous leaf's exit the path continues;
 elsewhere the nozzle retracts (beyond the profile's minimum travel), rises above everything
 printed so far, moves over and comes straight down. The solver checked the arxel's entry,
@@ -15,10 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ArxelError
-from ..geometry.nozzle import merge_collinear
 from .grammar import KINDS
-from .solver import chains, unit
-from .wire import BOTTOM, FLAT, commanded
+from .solver import chains
+from .wire import BOTTOM, FLAT, LeafStrokes, Templates
 
 TRAVEL = -1
 
@@ -38,56 +37,59 @@ class Toolpath:
 
 
 def build(grid, profile) -> Toolpath:
-    leaves = grid.leaves
-    order = np.argsort(leaves.fields["order"], kind="stable")
-    sizes = grid.leaf_sizes()
-    sr = leaves.fields["shape"].astype(np.int64) * 4 + leaves.fields["rotation"].astype(np.int64) // 90
-    corners = grid.leaf_ijk() * sizes[:, None]
-    lo, hi = corners.min(axis=0), (corners + sizes[:, None]).max(axis=0)
-    offset = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
-    templates: dict[tuple[int, float], object] = {}
-    wire = profile.wire
-    pts, kind, flow, speed, retract, leaf_at, pre, post = [], [], [], [], [], [], [], []
-    top = 0.0
-    here = here_dir = None
-    for leaf in order.tolist():  # one block of arrays per leaf; formatting is vectorised later
-        key = (int(sr[leaf]), float(sizes[leaf]))
-        if key not in templates:
-            templates[key] = commanded(grid.grammar.shapes[key[0]] * key[1], wire)
-        st = templates[key]
-        p = st.points + corners[leaf] + offset
-        first = merge_collinear(p)
-        if here is None or not chains(here, here_dir, p[0], unit(p[first[1]] - p[0])):
-            lift = max(top, here[2] if here is not None else 0.0) + profile.nozzle.clearance_mm
-            hops = [p[0] if here is None else [here[0], here[1], lift], [p[0][0], p[0][1], lift], p[0]]
-            if here is None:
-                hops = [[p[0][0], p[0][1], lift], p[0]]
-            hops = np.asarray(hops, float)
-            dist = float(np.linalg.norm(np.diff(np.vstack([here if here is not None else hops[0], hops]), axis=0),
-                                        axis=1).sum())
-            long = here is not None and dist > wire.retract_min_travel_mm and wire.retract_mm > 0
-            n = len(hops)
-            pts.append(hops), kind.append(np.full(n, TRAVEL)), flow.append(np.zeros(n)), speed.append(np.ones(n))
-            retract.append(np.zeros(n, bool)), leaf_at.append(np.full(n, -1))
-            pre.append(np.arange(n) == 0 if long else np.zeros(n, bool))
-            post.append(np.arange(n) == n - 1 if long else np.zeros(n, bool))
-        k = st.kind.astype(np.int64).copy()
-        on_bed = (np.abs(p[:-1, 2]) < 1e-9) & (np.abs(p[1:, 2]) < 1e-9) & (k == FLAT)
-        k[on_bed] = BOTTOM
-        pts.append(p[1:]), kind.append(k), flow.append(st.flow), speed.append(st.speed)
-        retract.append(st.retract_after)
-        la = np.full(len(k), -1)
-        la[0] = leaf
-        leaf_at.append(la), pre.append(np.zeros(len(k), bool)), post.append(np.zeros(len(k), bool))
-        top = max(top, float(p[:, 2].max()))
-        here, here_dir = p[-1], unit(p[-1] - p[first[-2]])
-    if not pts:
+    """The whole path in print order, from the leaves' placed strokes (``LeafStrokes``, kept
+    on the grid): a travel block before every leaf that does not chain from the one before,
+    then its strokes. Arrays in, arrays out; no loop over leaves."""
+    wire, clearance = profile.wire, profile.nozzle.clearance_mm
+    grid.strokes = st = LeafStrokes.of(grid, Templates.of(grid, wire))
+    n = len(st.rows)
+    if n == 0:
         none = np.zeros(0, bool)
         return Toolpath(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), none,
-                        np.zeros(0, np.int64), none, none, np.zeros(3), offset)
-    return Toolpath(np.concatenate(pts), np.concatenate(kind), np.concatenate(flow), np.concatenate(speed),
-                    np.concatenate(retract), np.concatenate(leaf_at), np.concatenate(pre), np.concatenate(post),
-                    np.concatenate(pts)[0].copy(), offset)
+                        np.zeros(0, np.int64), none, none, np.zeros(3), np.zeros(3))
+    corners = grid.leaf_ijk() * grid.leaf_sizes()[:, None]  # the offset follows the cubes, not the strokes
+    lo, hi = corners.min(axis=0), (corners + grid.leaf_sizes()[:, None]).max(axis=0)
+    offset = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
+    pts = st.points + offset
+    entry, exit_ = pts[st.pptr[:-1]], pts[st.pptr[1:] - 1]
+    chained = np.zeros(n, bool)
+    chained[1:] = chains(exit_[:-1], st.exit_dir[:-1], entry[1:], st.entry_dir[1:])
+    hops = np.where(chained, 0, 3)
+    hops[0] = 2  # the first travel starts above the first entry
+    top = np.maximum.reduceat(pts[:, 2], st.pptr[:-1])  # highest point of each leaf
+    lift = np.maximum(0.0, np.concatenate([[0.0], np.maximum.accumulate(top)[:-1]])) + clearance
+    nseg = np.diff(st.sptr)
+    block = hops + nseg
+    out = np.concatenate([[0], np.cumsum(block)])
+    m = int(out[-1])
+    points = np.empty((m, 3))
+    kind = np.full(m, TRAVEL, dtype=np.int64)
+    flow, speed = np.zeros(m), np.ones(m)
+    retract, pre, post = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
+    leaf_at = np.full(m, -1, dtype=np.int64)
+    # Travel: up from the last exit, over, straight down onto the entry.
+    t = np.flatnonzero(hops > 0)
+    last = out[t] + hops[t] - 1
+    points[last] = entry[t]
+    points[last - 1] = np.column_stack([entry[t, :2], lift[t]])
+    t3 = t[hops[t] == 3]
+    points[out[t3]] = np.column_stack([exit_[t3 - 1, :2], lift[t3]])
+    dist = np.abs(lift[t3] - exit_[t3 - 1, 2]) + np.hypot(*(entry[t3, :2] - exit_[t3 - 1, :2]).T) \
+        + np.abs(lift[t3] - entry[t3, 2])
+    long = t3[(dist > wire.retract_min_travel_mm) & (wire.retract_mm > 0)]
+    pre[out[long]] = True
+    post[out[long] + 2] = True
+    # Strokes: segment s of the leaf at position k ends at point s + k + 1.
+    seg_pos = np.repeat(np.arange(n), nseg)
+    s = np.arange(len(st.kind))
+    dst = np.repeat(out[:-1] + hops - st.sptr[:-1], nseg) + s
+    points[dst] = pts[s + seg_pos + 1]
+    a, b = pts[s + seg_pos], pts[s + seg_pos + 1]
+    on_bed = (np.abs(a[:, 2]) < 1e-9) & (np.abs(b[:, 2]) < 1e-9) & (st.kind == FLAT)
+    kind[dst] = np.where(on_bed, BOTTOM, st.kind)
+    flow[dst], speed[dst], retract[dst] = st.flow, st.speed, st.retract_after
+    leaf_at[out[:-1] + hops] = st.rows
+    return Toolpath(points, kind, flow, speed, retract, leaf_at, pre, post, points[0].copy(), offset)
 
 
 def check_volume(tp: Toolpath, grid, profile, job_file, scale: float) -> None:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.nozzle import merge_collinear
 from .grammar import TOL, stroke_kinds
 
 BOTTOM, UP, DOWN, FLAT = range(4)  # indices into grammar.KINDS
@@ -72,3 +73,97 @@ def commanded(points: np.ndarray, wire) -> Strokes:
             add(b, k)
     return Strokes(np.array(out), np.array(kind, dtype=np.int8), np.array(flow), np.array(speed),
                    np.array(retract, dtype=bool))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+@dataclass
+class Template(Strokes):
+    """One (shape, edge)'s commanded strokes in its arxel's frame, and the directions of its
+    first and last stroke (after merging collinear moves), which decide chaining."""
+
+    entry_dir: np.ndarray  # (3,)
+    exit_dir: np.ndarray  # (3,)
+
+
+class Templates:
+    """The commanded strokes of every (shape, edge) for one grammar and wire strategy,
+    computed once: the solver's relation tables, the material count and the toolpath all
+    read these, so that what was proved collision-free and counted is what is printed."""
+
+    def __init__(self, grammar, wire) -> None:
+        self.grammar, self.wire = grammar, wire
+        self._made: dict[tuple[int, float], Template] = {}
+
+    @classmethod
+    def of(cls, grid, wire) -> "Templates":
+        """The grid's templates (kept on the grid, so every stage shares them)."""
+        if grid.templates is None or grid.templates.grammar is not grid.grammar or grid.templates.wire != wire:
+            grid.templates = cls(grid.grammar, wire)
+        return grid.templates
+
+    def __call__(self, sr: int, edge: float) -> Template:
+        key = (int(sr), float(edge))
+        if key not in self._made:
+            st = commanded(self.grammar.shapes[key[0]] * key[1], self.wire)
+            keep = st.points[merge_collinear(st.points)]
+            self._made[key] = Template(st.points, st.kind, st.flow, st.speed, st.retract_after,
+                                       _unit(keep[1] - keep[0]), _unit(keep[-1] - keep[-2]))
+        return self._made[key]
+
+
+@dataclass
+class LeafStrokes:
+    """Every leaf's commanded strokes, placed, in one segment array with offsets.
+
+    Leaf ``rows[i]`` (the i-th in print order) owns points ``points[pptr[i]:pptr[i + 1]]``
+    (grid frame, mm) and segments ``kind[sptr[i]:sptr[i + 1]]`` (likewise flow, speed,
+    retract_after), with ``sptr[i] = pptr[i] - i``: variable length per leaf, no Python
+    object per leaf. Written to grid.npz when G-code is made.
+    """
+
+    rows: np.ndarray  # (n,) leaf row at each print position
+    pptr: np.ndarray  # (n + 1,) int64
+    points: np.ndarray  # (P, 3)
+    kind: np.ndarray  # (P - n,) int8
+    flow: np.ndarray
+    speed: np.ndarray
+    retract_after: np.ndarray
+    entry_dir: np.ndarray  # (n, 3) first stroke's direction, per print position
+    exit_dir: np.ndarray  # (n, 3) last stroke's direction
+
+    @property
+    def sptr(self) -> np.ndarray:
+        return self.pptr - np.arange(len(self.pptr))
+
+    @classmethod
+    def of(cls, grid, templates: Templates) -> "LeafStrokes":
+        """Place every leaf's template at the leaf, in print order: one vectorised fill per
+        (shape, edge) present, never a loop over leaves."""
+        leaves = grid.leaves
+        rows = np.argsort(leaves.fields["order"], kind="stable")
+        sizes = grid.leaf_sizes()[rows]
+        sr = (leaves.fields["shape"].astype(np.int64) * 4 + leaves.fields["rotation"].astype(np.int64) // 90)[rows]
+        corners = grid.leaf_ijk()[rows] * sizes[:, None]
+        keys, key_of = np.unique(np.stack([sr, leaves.level[rows].astype(np.int64)], axis=1), axis=0,
+                                 return_inverse=True)
+        key_of = key_of.ravel()
+        made = [templates(int(k[0]), grid.resolution_mm / 2.0 ** int(k[1])) for k in keys]
+        counts = np.array([len(t.points) for t in made], dtype=np.int64)[key_of]
+        pptr = np.concatenate([[0], np.cumsum(counts)])
+        n, total = len(rows), int(pptr[-1])
+        points = np.empty((total, 3))
+        seg = {name: np.empty(total - n, dtype=getattr(made[0], name).dtype if made else np.float64)
+               for name in ("kind", "flow", "speed", "retract_after")}
+        entry, exit_ = np.empty((n, 3)), np.empty((n, 3))
+        sptr = pptr[:-1] - np.arange(n)
+        for j, t in enumerate(made):
+            at = np.flatnonzero(key_of == j)
+            points[pptr[at][:, None] + np.arange(len(t.points))] = t.points[None] + corners[at][:, None]
+            idx = sptr[at][:, None] + np.arange(len(t.kind))
+            for name, arr in seg.items():
+                arr[idx] = getattr(t, name)[None]
+            entry[at], exit_[at] = t.entry_dir, t.exit_dir
+        return cls(rows, pptr, points, seg["kind"], seg["flow"], seg["speed"], seg["retract_after"], entry, exit_)
