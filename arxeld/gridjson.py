@@ -31,56 +31,57 @@ def schema() -> dict:
     return base
 
 
-def _numbers(values: np.ndarray) -> np.ndarray:
-    """Floats as JSON text: rounded to 6 decimals, shortest form up to 10 digits."""
-    return np.char.mod("%.10g", np.round(values, 6) + 0.0)  # + 0.0 turns -0.0 into 0.0
+def _texts(values: np.ndarray, fmt) -> np.ndarray:
+    """Each value's JSON text as an object array, formatting every distinct value once: most
+    columns take few values (sizes, levels, coordinates on the grid, per-region fields)."""
+    uniq, inv = np.unique(values, return_inverse=True)
+    return np.array([fmt(v) for v in uniq.tolist()] or [""], dtype=object)[inv.ravel()]
+
+
+def _number(v: float) -> str:
+    """A float as JSON text: rounded to 6 decimals, shortest form up to 10 digits."""
+    return "%.10g" % (float(np.round(v, 6)) + 0.0)  # + 0.0 turns -0.0 into 0.0
 
 
 def _field_text(grid: Grid, f, values: np.ndarray) -> np.ndarray:
-    """A leaf field as JSON text per leaf, with the unset value as null."""
-    unset = values == f.fill
+    """A leaf field as JSON text per leaf, with an integer field's unset value as null."""
     if f.names is not None:
-        names = np.array([json.dumps(n) for n in getattr(grid, f.names)] + ["null"], dtype=object)
-        return names[np.where(unset, len(names) - 1, values)].astype(str)
-    text = _numbers(values.astype(np.float64)) if np.issubdtype(f.dtype, np.floating) \
-        else np.char.mod("%d", values.astype(np.int64))
-    return np.where(unset & (not np.issubdtype(f.dtype, np.floating)), "null", text)
-
-
-def _join(parts: list) -> np.ndarray:
-    out = parts[0]
-    for p in parts[1:]:
-        out = np.char.add(out, p)
-    return out
+        names = [json.dumps(n) for n in getattr(grid, f.names)]
+        return _texts(values, lambda v: "null" if v == f.fill else names[v])
+    if np.issubdtype(f.dtype, np.floating):
+        return _texts(values.astype(np.float64), _number)
+    return _texts(values.astype(np.int64), lambda v: "null" if v == f.fill else str(v))
 
 
 def write_grid_json(grid: Grid, path: Path, chunk: int = 100_000, progress=None) -> None:
     """Stream the grid to ``path`` a chunk of arxels at a time, via a temporary file.
 
-    ``progress(done, total)`` is called after each chunk.
+    Each chunk is one ``%`` over a repeated row template, fed with an object array of the
+    columns' texts; ``progress(done, total)`` is called after each chunk.
     """
     leaves = grid.leaves
     tmp = path.with_suffix(path.suffix + ".tmp")
     head = {"$schema": SCHEMA_ID, "resolution_mm": grid.resolution_mm,
             "origin_mm": [float(v) for v in grid.origin_mm], "shape": list(grid.shape),
             "regions": grid.regions, "materials": grid.materials}
+    vertices = ",".join("[%s,%s,%s]" for _ in range(8))
+    row = ('{"index":%s,"level":%s,"centre":[%s,%s,%s],"size":%s,"vertices":[' + vertices + "]"
+           + "".join(f',"{f.name}":%s' for f in LEAF_FIELDS.values()) + "}")
     all_ijk, all_sizes = grid.leaf_ijk(), grid.leaf_sizes()
     with tmp.open("w", encoding="utf-8") as f:
         f.write(json.dumps(head)[:-1] + ', "arxels": [')
         for s in range(0, len(leaves), chunk):
             sl = slice(s, s + chunk)
             ijk, sizes = all_ijk[sl], all_sizes[sl]
-            centre = _numbers((ijk + 0.5) * sizes[:, None])
-            corners = _numbers(((ijk[:, None, :] + UNIT_CORNERS[None]) * sizes[:, None, None]).reshape(-1, 24))
-            vertices = _join(sum(([("[" if v == 0 else ",["), corners[:, 3 * v], ",", corners[:, 3 * v + 1], ",",
-                                   corners[:, 3 * v + 2], "]"] for v in range(8)), []))
-            parts = ['{"index":', np.char.mod("%d", leaves.index[sl]), ',"level":', np.char.mod("%d", leaves.level[sl]),
-                     ',"centre":[', centre[:, 0], ",", centre[:, 1], ",", centre[:, 2], '],"size":',
-                     _numbers(sizes), ',"vertices":[', vertices, "]"]
-            for field in LEAF_FIELDS.values():
-                parts += [f',"{field.name}":', _field_text(grid, field, leaves.fields[field.name][sl])]
-            parts.append("}")
-            f.write(("," if s else "") + ",".join(_join(parts).tolist()))
+            k = len(sizes)
+            lo_hi = _texts(np.stack([ijk * sizes[:, None], (ijk + 1) * sizes[:, None]]), _number).reshape(2, k, 3)
+            cols = [_texts(leaves.index[sl], str), _texts(leaves.level[sl], str)]
+            cols += list(_texts((ijk + 0.5) * sizes[:, None], _number).reshape(k, 3).T)
+            cols.append(_texts(sizes, _number))
+            cols += [lo_hi[int(corner[axis]), :, axis] for corner in UNIT_CORNERS for axis in range(3)]
+            cols += [_field_text(grid, fd, leaves.fields[fd.name][sl]) for fd in LEAF_FIELDS.values()]
+            table = np.stack(cols, axis=1)
+            f.write(("," if s else "") + ",".join([row] * k) % tuple(table.ravel().tolist()))
             if progress:
                 progress(min(s + chunk, len(leaves)), len(leaves))
         f.write("]}\n")

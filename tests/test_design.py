@@ -582,3 +582,35 @@ def test_plan_of_small_dense_arxels_is_collision_free(tmp_path):
     p = Planned(job, tmp_path / "out")
     assert_solved_fields(p)
     assert_collision_free(p)
+
+
+@pytest.mark.parametrize("which", ["ulna", "box_fine"])
+def test_neighbour_pairs_are_every_pair_within_reach(which, ulna, box_fine):
+    """The banded pair search (a few base cells around each leaf) against all n² pairs, in mm."""
+    from arxeld.design.solver import Layout, PairTables, neighbour_pairs
+    from arxeld.errors import CancelToken
+    from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
+
+    job = {"ulna": ulna, "box_fine": box_fine}[which].job
+    pm = make_plugin_manager(entry_points=False)
+    grid = pm.hook.arxel_discretise(job=job, progress=None, cancel=CancelToken())
+    grid = pm.hook.arxel_subdivide(job=job, grid=grid, progress=None, cancel=CancelToken())
+    grid.grammar = collect_grammars(pm, 45)["basic"]
+    nozzle = Nozzle.from_profile(job.profile, margin=PLAN_MARGIN_MM)
+    layout = Layout.of(grid)
+    pad = PairTables(Templates(grid.grammar, job.profile.wire), nozzle, layout.unit_mm,
+                     sorted(set(layout.width.tolist()))).pad_mm
+    e, c = neighbour_pairs(layout, grid.shape, nozzle.reach, pad)
+    size = grid.leaf_sizes()
+    lo = grid.leaf_ijk() * size[:, None]
+    hi = lo + size[:, None]
+    E, C = np.meshgrid(np.arange(len(size)), np.arange(len(size)), indexing="ij")
+    E, C = E.ravel(), C.ravel()
+    earlier = layout.order[E] < layout.order[C]
+    gap = np.maximum(0, np.maximum(lo[E, :2] - pad - hi[C, :2], lo[C, :2] - hi[E, :2] - pad))
+    near = (np.hypot(gap[:, 0], gap[:, 1]) < nozzle.reach) & (hi[E, 2] + pad > lo[C, 2])
+    below = np.isclose(hi[E, 2], lo[C, 2]) & np.all(gap == 0, axis=1)
+    want = earlier & (near | below)
+    assert len(set(zip(e.tolist(), c.tolist()))) == len(e)  # no pair twice
+    assert set(zip(e.tolist(), c.tolist())) == set(zip(E[want].tolist(), C[want].tolist()))
+    assert len(grid.level_counts()) >= 2 and want.sum() > len(size)

@@ -19,6 +19,7 @@ which must support its first stroke). The search is therefore banded:
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,7 +76,8 @@ def neighbour_pairs(layout: Layout, grid_shape: tuple[int, int, int], reach_mm: 
     base_flat = np.ravel_multi_index(layout.base_ijk.T, grid_shape)
     by_base = np.argsort(base_flat, kind="stable")
     starts = np.searchsorted(base_flat[by_base], np.arange(nx * ny * nz + 1))
-    m = 1 + int(np.ceil((reach_mm + 2 * pad_mm) / (layout.unit_mm * int(layout.width.max()))))
+    # Base cells d apart leave a gap of at least (|d| - 1) cells: within reach while |d| ≤ m.
+    m = int(np.ceil((reach_mm + 2 * pad_mm) / (layout.unit_mm * int(layout.width.max()))))
     pad = pad_mm / layout.unit_mm
     reach = reach_mm / layout.unit_mm
     lo, hi = layout.origin.astype(np.float64), (layout.origin + layout.width[:, None]).astype(np.float64)
@@ -99,9 +101,11 @@ def neighbour_pairs(layout: Layout, grid_shape: tuple[int, int, int], reach_mm: 
                 above = hi[e_rep, 2] + pad > lo[c_rep, 2]
                 below = (hi[e_rep, 2] == lo[c_rep, 2]) & np.all(gap == 0, axis=1)
                 keep = (near & above) | below
-                es.append(e_rep[keep]), cs.append(c_rep[keep])
+                es.append(e_rep[keep].astype(np.int32)), cs.append(c_rep[keep].astype(np.int32))
     e, c = np.concatenate(es), np.concatenate(cs)
-    srt = np.lexsort((-layout.order[e], layout.order[c]))
+    del es, cs
+    # By c's position, then the latest e first: one int64 key sorts faster than a lexsort.
+    srt = np.argsort(layout.order[c] * n + (n - 1 - layout.order[e]))
     return e[srt], c[srt]
 
 
@@ -218,6 +222,22 @@ def _mask(bools: np.ndarray) -> int:
     return int(sum(1 << int(i) for i in np.flatnonzero(bools)))
 
 
+def _unique_rows(columns) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique`` of the rows of small integer ``columns`` (callables, each making one
+    column, so that only one is held at a time), with the inverse: through one int64 code
+    per row, since sorting 10^7 codes takes a second and sorting rows as records a minute."""
+    code, lows, dims = None, [], []
+    for make in columns:
+        col = make().astype(np.int64)
+        lo = int(col.min()) if len(col) else 0
+        dim = int(col.max()) - lo + 1 if len(col) else 1
+        col -= lo
+        code = col if code is None else code * dim + col
+        lows.append(lo), dims.append(dim)
+    codes, key_of = np.unique(code, return_inverse=True)
+    return np.stack(np.unravel_index(codes, dims), axis=1) + np.array(lows), key_of.ravel().astype(np.int32)
+
+
 class Relations:
     """A layout's neighbour pairs with their relation tables, read by the solver and the budget.
 
@@ -228,20 +248,19 @@ class Relations:
         e, c = pairs
         n = len(layout.order)
         self.e, self.c = e, c
-        rel = layout.origin[e] - layout.origin[c]
         prev = np.full(n, -1, dtype=np.int64)
         prev[layout.by_position[1:]] = layout.by_position[:-1]
-        keys = np.stack([layout.width[e], layout.width[c], rel[:, 0], rel[:, 1], rel[:, 2],
-                         (prev[c] == e).astype(np.int64)], axis=1)
-        uniq, key_of = np.unique(keys, axis=0, return_inverse=True) if len(keys) else (np.zeros((0, 6), np.int64),
-                                                                                         np.zeros(0, np.int64))
+        origin, width = layout.origin, layout.width
+        uniq, key_of = _unique_rows([lambda: width[e], lambda: width[c]]
+                                    + [lambda a=a: origin[e, a] - origin[c, a] for a in range(3)]
+                                    + [lambda: prev[c] == e])
         self.tables = tables
         made = [tables.table(int(u[0]), int(u[1]), (int(u[2]), int(u[3]), int(u[4])), bool(u[5])) for u in uniq]
         self.forbid = [t[0] for t in made]
         self.support = [t[1] for t in made]
         self.chain = [t[2] for t in made]
         self.may_support = [_or(t[1]) for t in made]  # shapes of c that some shape of e carries
-        self.key = key_of.ravel()
+        self.key = key_of
         self.on_bed = layout.origin[:, 2] == 0
         self.self_ok = [tables.self_ok[int(w)] for w in layout.width]
 
@@ -291,9 +310,10 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
     """
     n = len(layout.order)
     R = relations
-    ptr = np.searchsorted(layout.order[R.c], np.arange(n + 1)).tolist()
-    e_list, key_list = R.e.tolist(), R.key.tolist()
-    e_pos = layout.order[R.e].tolist()
+    # Flat int arrays, read one item at a time as fast as lists, at 4-8 bytes per pair
+    # instead of a Python int each.
+    ptr = _ints(np.searchsorted(layout.order[R.c], np.arange(n + 1)), "q")
+    e_list, key_list, order_l = _ints(R.e, "q"), _ints(R.key, "i"), _ints(layout.order, "q")
     forbid_t, support_t, chain_t, self_ok, on_bed = R.forbid, R.support, R.chain, R.self_ok, R.on_bed.tolist()
     may_support = R.may_support
     sr = [-1] * n
@@ -352,7 +372,7 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
             # A neighbour that forbids a candidate, or one that could have carried a candidate
             # that nothing carried.
             if forbid_t[key_list[p]][sr[e_list[p]]] & every or may_support[key_list[p]] & floating:
-                culprits.add(e_pos[p])
+                culprits.add(order_l[e_list[p]])
         target = max(culprits, default=-1)
         backtracks += 1
         stuck += 1
@@ -379,6 +399,12 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
         sr[by_pos[target]] = -1
         k = target
     return Solution(np.array(sr, dtype=np.int64), layout.order.copy(), backtracks, depth)
+
+
+def _ints(values: np.ndarray, code: str) -> array:
+    out = array(code)
+    out.frombytes(np.ascontiguousarray(values, dtype=np.int64 if code == "q" else np.int32).tobytes())
+    return out
 
 
 def _candidates(ranked: list[int], k: int, by_pos, sr, ptr_l, e_list, key_list, chain_t) -> list[int]:
