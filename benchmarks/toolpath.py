@@ -18,6 +18,7 @@ import yaml
 
 from arxeld import pipeline
 from arxeld.design.toolpath import build, gcode
+from arxeld.errors import CancelToken
 from arxeld.gcode.audit import audit
 from arxeld.job import load_job
 from arxeld.pluginmanager import make_plugin_manager
@@ -29,10 +30,10 @@ def solved_grid(job):
     pm = make_plugin_manager(entry_points=False)
     chosen = pipeline.resolve_stages(pm, {}, job.path)
     grammars = pipeline.collect_grammars(pm, job.profile.nozzle.cone_half_angle_deg)
-    grid = chosen["discretise"][1](job=job, progress=None)
+    grid = chosen["discretise"][1](job=job, progress=None, cancel=CancelToken())
     for stage in ("subdivide", "grammar", "solve", "budget"):
         extra = {"grammars": grammars} if stage == "grammar" else {}
-        grid = chosen[stage][1](job=job, grid=grid, progress=None, **extra)
+        grid = chosen[stage][1](job=job, grid=grid, progress=None, cancel=CancelToken(), **extra)
     return grid
 
 

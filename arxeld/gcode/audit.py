@@ -126,7 +126,9 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
     # Strokes in chunks, in print order. Printed points stay in the active set only while a
     # later stroke still goes below them (or within ρ of their height, which a stroke may
     # start on): the print rises floor by floor, so the set stays about one floor of
-    # material and the check stays linear in the length of the G-code.
+    # material and the check stays linear in the length of the G-code. A chunk's strokes
+    # are close together, so each chunk meets only the active points within the nozzle's
+    # reach of its own box: a mask over the set instead of a search tree over all of it.
     low = np.minimum(s_start[:, 2], s_end[:, 2])
     future_low = np.minimum.accumulate(low[::-1])[::-1]
     prev_printed = np.concatenate([[False], s_ext[:-1]])
@@ -139,8 +141,12 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
         mine = a + np.flatnonzero(s_ext[a:b])
         new = sample_moves(s_start[mine], s_end[mine])
         new.move = mine[new.move]
-        printed = Samples(*(np.concatenate([x, y]) for x, y in zip(
+        everything = Samples(*(np.concatenate([x, y]) for x, y in zip(
             (active.points, active.move, active.start, active.end), (new.points, new.move, new.start, new.end))))
+        span = np.vstack([tips.points[:, :2], s_start[a:b, :2]])  # the chunk's tips and its strokes' starts
+        lo, hi = span.min(axis=0) - nozzle.reach, span.max(axis=0) + nozzle.reach
+        box = np.flatnonzero(np.all((everything.points[:, :2] >= lo) & (everything.points[:, :2] <= hi), axis=1))
+        printed = Samples(everything.points[box], everything.move[box], everything.start[box], everything.end[box])
         # A tip stays attached to the stroke just before its own when that one printed and ended here.
         attached = np.where(prev_printed[tips.move], tips.move - 1, -1)
         ti, qi = hit_pairs(nozzle, tips, printed, attached=attached, later_only=True)
@@ -162,6 +168,7 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
                     findings.append(Finding("floating", int(s_line[i]), f"printing starts at "
                                             f"{np.round(s_start[i], 3).tolist()}, neither on the bed nor on printed material"))
         if b < len(s_start):
-            keep = printed.points[:, 2] > future_low[b] - nozzle.joint_radius
-            active = Samples(printed.points[keep], printed.move[keep], printed.start[keep], printed.end[keep])
+            keep = everything.points[:, 2] > future_low[b] - nozzle.joint_radius
+            active = Samples(everything.points[keep], everything.move[keep], everything.start[keep],
+                             everything.end[keep])
     return rp, findings
