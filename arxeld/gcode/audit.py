@@ -132,7 +132,7 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
     low = np.minimum(s_start[:, 2], s_end[:, 2])
     future_low = np.minimum.accumulate(low[::-1])[::-1]
     prev_printed = np.concatenate([[False], s_ext[:-1]])
-    active = Samples(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+    act_pts, act_move = np.zeros((0, 3)), np.zeros(0, np.int64)  # the active set: sample points, their stroke
     for a in range(0, len(s_start), chunk):
         if cancel is not None:
             cancel.check()
@@ -140,13 +140,12 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
         tips = sample_moves(s_start[a:b], s_end[a:b], first_move=a)
         mine = a + np.flatnonzero(s_ext[a:b])
         new = sample_moves(s_start[mine], s_end[mine])
-        new.move = mine[new.move]
-        everything = Samples(*(np.concatenate([x, y]) for x, y in zip(
-            (active.points, active.move, active.start, active.end), (new.points, new.move, new.start, new.end))))
+        pts_all, move_all = np.concatenate([act_pts, new.points]), np.concatenate([act_move, mine[new.move]])
         span = np.vstack([tips.points[:, :2], s_start[a:b, :2]])  # the chunk's tips and its strokes' starts
         lo, hi = span.min(axis=0) - nozzle.reach, span.max(axis=0) + nozzle.reach
-        box = np.flatnonzero(np.all((everything.points[:, :2] >= lo) & (everything.points[:, :2] <= hi), axis=1))
-        printed = Samples(everything.points[box], everything.move[box], everything.start[box], everything.end[box])
+        box = np.flatnonzero(np.all((pts_all[:, :2] >= lo) & (pts_all[:, :2] <= hi), axis=1))
+        q = pts_all[box]
+        printed = Samples(q, move_all[box], q, q)  # hit_pairs reads a printed sample's point and stroke only
         # A tip stays attached to the stroke just before its own when that one printed and ended here.
         attached = np.where(prev_printed[tips.move], tips.move - 1, -1)
         ti, qi = hit_pairs(nozzle, tips, printed, attached=attached, later_only=True)
@@ -168,7 +167,6 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
                     findings.append(Finding("floating", int(s_line[i]), f"printing starts at "
                                             f"{np.round(s_start[i], 3).tolist()}, neither on the bed nor on printed material"))
         if b < len(s_start):
-            keep = everything.points[:, 2] > future_low[b] - nozzle.joint_radius
-            active = Samples(everything.points[keep], everything.move[keep], everything.start[keep],
-                             everything.end[keep])
+            keep = pts_all[:, 2] > future_low[b] - nozzle.joint_radius
+            act_pts, act_move = pts_all[keep], move_all[keep]
     return rp, findings
