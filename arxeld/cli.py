@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import signal
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -30,6 +32,16 @@ err = Console(stderr=True, soft_wrap=True)
 JSON = typer.Option(False, "--json", help="print JSON for scripts")
 
 
+@contextmanager
+def _on_ctrl_c(handler) -> Iterator[None]:
+    """Run the block with ``handler`` on SIGINT (a clean stop instead of KeyboardInterrupt)."""
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 @app.command()
 def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
          out_dir: Path = typer.Option(None, "--out", "-o", help="output folder (default: out/ beside the job)"),
@@ -48,15 +60,12 @@ def plan(job_file: Path = typer.Argument(..., help="the job.yaml to plan"),
             raise KeyboardInterrupt
         cancel.set("interrupted (Ctrl-C)")
 
-    previous = signal.signal(signal.SIGINT, interrupted)
-    try:
-        with Progress(TextColumn("{task.description:<12}"), BarColumn(), TaskProgressColumn(),
-                      TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as bar:
-            task = bar.add_task("plan", total=None)
-            report = run(job, pm, out_dir, cancel=cancel, progress=lambda step, done, steps: bar.update(
-                task, completed=done, total=steps, description=step))
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    with _on_ctrl_c(interrupted), Progress(TextColumn("{task.description:<12}"), BarColumn(), TaskProgressColumn(),
+                                           TimeElapsedColumn(), console=err, transient=True,
+                                           disable=not err.is_terminal) as bar:
+        task = bar.add_task("plan", total=None)
+        report = run(job, pm, out_dir, cancel=cancel, progress=lambda step, done, steps: bar.update(
+            task, completed=done, total=steps, description=step))
     for w in report.get("warnings", []):
         err.print(f"[yellow]warning:[/] {w}", highlight=False)
     if as_json:
@@ -193,11 +202,8 @@ def send(gcode: Path = typer.Argument(..., help="the G-code file to stream"),
     with Progress(TextColumn("streaming"), BarColumn(), TextColumn("{task.completed}/{task.total} lines"),
                   TimeElapsedColumn(), console=err, transient=True, disable=not err.is_terminal) as bar:
         task = bar.add_task("send", total=len(commands))
-        previous = signal.signal(signal.SIGINT, lambda *_: link.cancel("interrupted (Ctrl-C)"))
-        try:
+        with _on_ctrl_c(lambda *_: link.cancel("interrupted (Ctrl-C)")):
             result = link.run_job(commands, on_progress=lambda s: bar.update(task, completed=s.job_lines_sent))
-        finally:
-            signal.signal(signal.SIGINT, previous)
     link.port.close()
     s = result.stats
     if as_json:

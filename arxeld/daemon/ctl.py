@@ -65,8 +65,7 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
     """Add the daemon commands to ``app``."""
 
     @app.callback()
-    def choose_daemon(socket: Path = SOCKET,
-                      url: str = URL, token: str = TOKEN) -> None:
+    def choose_daemon(socket: Path = SOCKET, url: str = URL, token: str = TOKEN) -> None:
         """Global options: which daemon the daemon commands talk to (``where`` reads them)."""
 
     def show(data: Any, as_json: bool, text: str) -> None:
@@ -76,7 +75,8 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
             out.print(text, highlight=False)
 
     @app.command()
-    def submit(ctx: typer.Context, file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
+    def submit(ctx: typer.Context,
+               file: Path = typer.Argument(..., help="a job.yaml (uploaded with every file it names) or a .gcode file"),
                print_it: bool = typer.Option(True, "--print/--no-print",
                                              help="print it once it is ready and the printer is free"),
                wait: bool = typer.Option(False, "--wait", help="wait until the job ends and print its state"),
@@ -101,7 +101,8 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
             raise typer.Exit(1)
 
     @app.command()
-    def jobs(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def jobs(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN,
+             as_json: bool = JSON) -> None:
         """List the daemon's jobs, with the progress of a running print."""
         listed = client.call(where(ctx, socket, url, token), "GET", "/jobs")
         if as_json:
@@ -113,7 +114,8 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
         out.print(table)
 
     @app.command()
-    def status(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def status(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN,
+               as_json: bool = JSON) -> None:
         """The printer link, firmware, temperatures with targets and the running job."""
         st = client.call(where(ctx, socket, url, token), "GET", "/status")
         if as_json:
@@ -149,25 +151,29 @@ def register(app: typer.Typer, out: Console, err: Console) -> None:
     control("resume", "Resume a paused print from the line after the last one sent.", ", resumed")
 
     @app.command()
-    def estop(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def estop(ctx: typer.Context, socket: Path = SOCKET, url: str = URL, token: str = TOKEN,
+              as_json: bool = JSON) -> None:
         """Emergency stop: M112 out of band, heaters off; the job fails and the firmware needs a reset."""
         st = client.call(where(ctx, socket, url, token), "POST", "/printer/estop", {})
         show(st, as_json, "emergency stop sent (M112, heaters off); reset the printer before the next job")
 
     @app.command()
-    def rm(ctx: typer.Context, job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def rm(ctx: typer.Context, job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN,
+           as_json: bool = JSON) -> None:
         """Remove a finished job and its files from the daemon."""
         answer = client.call(where(ctx, socket, url, token), "DELETE", f"/jobs/{job_id}")
         show(answer, as_json, f"job {job_id} removed")
 
     @app.command()
-    def logs(ctx: typer.Context, job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
+    def logs(ctx: typer.Context, job_id: int, socket: Path = SOCKET, url: str = URL, token: str = TOKEN,
+             as_json: bool = JSON) -> None:
         """Print a job's log: its state changes and what the firmware said."""
         answer = client.call(where(ctx, socket, url, token), "GET", f"/jobs/{job_id}/log")
         show(answer, as_json, answer["log"].rstrip("\n"))
 
     @app.command()
-    def artifacts(ctx: typer.Context, job_id: int, out_dir: Path = typer.Option(..., "--out", "-o", help="folder to download into"),
+    def artifacts(ctx: typer.Context, job_id: int,
+                  out_dir: Path = typer.Option(..., "--out", "-o", help="folder to download into"),
                   socket: Path = SOCKET, url: str = URL, token: str = TOKEN, as_json: bool = JSON) -> None:
         """Download a job's files: its job.yaml and meshes, grid.json, report.json, print.gcode, preview.png."""
         target = where(ctx, socket, url, token)

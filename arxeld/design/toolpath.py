@@ -1,8 +1,8 @@
 """From a solved grid to spatial-printing G-code: one continuous path wherever shapes chain.
 
 Leaves are taken in solved order with their placed commanded strokes (``wire.LeafStrokes``,
-from the same templates the solver proved), the object centred on the bed at the delta's origin with its lowest
-floor on the bed. Where a leaf's entry is the previous leaf's exit the path continues;
+from the same templates the solver proved), the object centred on the bed at the delta's
+origin with its lowest floor on the bed. Where a leaf's entry is the previous leaf's exit the path continues;
 elsewhere the nozzle retracts (beyond the profile's minimum travel), rises above everything
 printed so far, moves over and comes straight down. The solver checked the arxel's entry,
 the lowest point of that descent; the audit checks the whole travel.
@@ -47,8 +47,9 @@ def build(grid, profile) -> Toolpath:
         none = np.zeros(0, bool)
         return Toolpath(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0), none,
                         np.zeros(0, np.int64), none, none, np.zeros(3), np.zeros(3))
-    corners = grid.leaf_ijk() * grid.leaf_sizes()[:, None]  # the offset follows the cubes, not the strokes
-    lo, hi = corners.min(axis=0), (corners + grid.leaf_sizes()[:, None]).max(axis=0)
+    sizes = grid.leaf_sizes()[:, None]
+    corners = grid.leaf_ijk() * sizes  # the offset follows the cubes, not the strokes
+    lo, hi = corners.min(axis=0), (corners + sizes).max(axis=0)
     offset = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
     pts = st.points + offset
     entry, exit_ = pts[st.pptr[:-1]], pts[st.pptr[1:] - 1]
@@ -58,7 +59,8 @@ def build(grid, profile) -> Toolpath:
     hops[0] = 2  # the first travel starts above the first entry
     top = np.maximum.reduceat(pts[:, 2], st.pptr[:-1])  # highest point of each leaf
     lift = np.maximum(0.0, np.concatenate([[0.0], np.maximum.accumulate(top)[:-1]])) + clearance
-    nseg = np.diff(st.sptr)
+    sptr = st.sptr
+    nseg = np.diff(sptr)
     block = hops + nseg
     out = np.concatenate([[0], np.cumsum(block)])
     m = int(out[-1])
@@ -82,7 +84,7 @@ def build(grid, profile) -> Toolpath:
     # Strokes: segment s of the leaf at position k ends at point s + k + 1.
     seg_pos = np.repeat(np.arange(n), nseg)
     s = np.arange(len(st.kind))
-    dst = np.repeat(out[:-1] + hops - st.sptr[:-1], nseg) + s
+    dst = np.repeat(out[:-1] + hops - sptr[:-1], nseg) + s
     points[dst] = pts[s + seg_pos + 1]
     a, b = pts[s + seg_pos], pts[s + seg_pos + 1]
     on_bed = (np.abs(a[:, 2]) < 1e-9) & (np.abs(b[:, 2]) < 1e-9) & (st.kind == FLAT)

@@ -147,10 +147,10 @@ class LeafStrokes:
         sizes = grid.leaf_sizes()[rows]
         sr = (leaves.fields["shape"].astype(np.int64) * 4 + leaves.fields["rotation"].astype(np.int64) // 90)[rows]
         corners = grid.leaf_ijk()[rows] * sizes[:, None]
-        keys, key_of = np.unique(np.stack([sr, leaves.level[rows].astype(np.int64)], axis=1), axis=0,
-                                 return_inverse=True)
+        # One int code per (shape, level): np.unique over rows sorts records, far slower.
+        keys, key_of = np.unique(sr * 256 + leaves.level[rows].astype(np.int64), return_inverse=True)
         key_of = key_of.ravel()
-        made = [templates(int(k[0]), grid.resolution_mm / 2.0 ** int(k[1])) for k in keys]
+        made = [templates(int(k) // 256, grid.resolution_mm / 2.0 ** (int(k) % 256)) for k in keys]
         counts = np.array([len(t.points) for t in made], dtype=np.int64)[key_of]
         pptr = np.concatenate([[0], np.cumsum(counts)])
         n, total = len(rows), int(pptr[-1])
