@@ -88,3 +88,13 @@ def test_mesh_without_volume_is_refused(tmp_path):
     result = run_cli("plan", tmp_path / "job.yaml", "--out", tmp_path / "out")
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "mesh: " in result.stderr and "encloses no volume" in result.stderr
+
+
+@pytest.mark.parametrize("url", ["http://[::1", "http://h:99999", "http://h:abc", "ftp://x", "http://"])
+@pytest.mark.parametrize("where", ["global", "command", "environment"])
+def test_a_malformed_daemon_url_is_one_line_exit_2(url, where):
+    args, env = {"global": (["--url", url, "jobs"], {}), "command": (["jobs", "--url", url], {}),
+                 "environment": (["jobs"], {"ARXELD_URL": url})}[where]
+    result = run_cli(*args, env=env)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.count("\n") == 1 and "--url" in result.stderr and "http://HOST:PORT" in result.stderr

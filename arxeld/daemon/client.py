@@ -66,11 +66,15 @@ class Target:
     def connection(self, timeout: float) -> http.client.HTTPConnection:
         if self.url is None:
             return _UnixConnection(self.socket, timeout)
-        parts = urllib.parse.urlsplit(self.url)
-        if parts.scheme != "http" or not parts.hostname:
+        try:  # urlsplit and .port raise ValueError on a bad IPv6 bracket or port
+            parts = urllib.parse.urlsplit(self.url)
+            scheme, host, port = parts.scheme, parts.hostname, parts.port
+        except ValueError:
+            scheme = host = port = None
+        if scheme != "http" or not host:
             raise ArxelError(None, "--url", f"{self.url!r} is not an http://HOST:PORT address",
                              "give the daemon's --listen address, e.g. http://printer.local:8750")
-        return http.client.HTTPConnection(parts.hostname, parts.port or 80, timeout=timeout, blocksize=256 * 1024)
+        return http.client.HTTPConnection(host, port or 80, timeout=timeout, blocksize=256 * 1024)
 
     def headers(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"} if self.url and self.token else {}
