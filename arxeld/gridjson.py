@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import replacing
 from .grid import LEAF_FIELDS, UNIT_CORNERS, Grid
 
 SCHEMA_ID = "https://arxeld.dev/schemas/grid-1.json"
@@ -60,7 +61,6 @@ def write_grid_json(grid: Grid, path: Path, chunk: int = 100_000, progress=None)
     columns' texts; ``progress(done, total)`` is called after each chunk.
     """
     leaves = grid.leaves
-    tmp = path.with_suffix(path.suffix + ".tmp")
     head = {"$schema": SCHEMA_ID, "resolution_mm": grid.resolution_mm,
             "origin_mm": [float(v) for v in grid.origin_mm], "shape": list(grid.shape),
             "regions": grid.regions, "materials": grid.materials}
@@ -68,7 +68,7 @@ def write_grid_json(grid: Grid, path: Path, chunk: int = 100_000, progress=None)
     row = ('{"index":%s,"level":%s,"centre":[%s,%s,%s],"size":%s,"vertices":[' + vertices + "]"
            + "".join(f',"{f.name}":%s' for f in LEAF_FIELDS.values()) + "}")
     all_ijk, all_sizes = grid.leaf_ijk(), grid.leaf_sizes()
-    with tmp.open("w", encoding="utf-8") as f:
+    with replacing(path) as tmp, tmp.open("w", encoding="utf-8") as f:
         f.write(json.dumps(head)[:-1] + ', "arxels": [')
         for s in range(0, len(leaves), chunk):
             sl = slice(s, s + chunk)
@@ -85,7 +85,6 @@ def write_grid_json(grid: Grid, path: Path, chunk: int = 100_000, progress=None)
             if progress:
                 progress(min(s + chunk, len(leaves)), len(leaves))
         f.write("]}\n")
-    tmp.replace(path)
 
 
 def write_grid_npz(grid: Grid, path: Path) -> None:
@@ -99,7 +98,6 @@ def write_grid_npz(grid: Grid, path: Path) -> None:
     st = grid.strokes  # the placed strokes, once a toolpath was made (arxeld.design.wire.LeafStrokes)
     strokes = {} if st is None else {"stroke_rows": st.rows, "stroke_pptr": st.pptr, "stroke_points": st.points,
                                      "stroke_kind": st.kind}
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), base=leaves.base, level=leaves.level,
-                        index=leaves.index, **{f"field_{k}": v for k, v in leaves.fields.items()}, **strokes)
-    tmp.replace(path)
+    with replacing(path) as tmp:
+        np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), base=leaves.base, level=leaves.level,
+                            index=leaves.index, **{f"field_{k}": v for k, v in leaves.fields.items()}, **strokes)

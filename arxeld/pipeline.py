@@ -10,6 +10,7 @@ from typing import Callable
 import numpy as np
 import pluggy
 
+from .atomic import replacing
 from .errors import ArxelError, CancelToken
 from .design.grammar import validate as validate_grammar
 from .facts import ARTIFACTS, GRID_JSON, GRID_NPZ, REPORT_JSON, STAGES
@@ -131,7 +132,5 @@ def build_report(job: LoadedJob, grid, stages: dict) -> dict:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    """Write via a temporary file so that a crash never leaves half a report."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    with replacing(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")

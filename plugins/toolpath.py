@@ -4,6 +4,7 @@ and a preview."""
 from __future__ import annotations
 
 from arxeld import facts
+from arxeld.atomic import replacing
 from arxeld.design.budget import mass_g
 from arxeld.design.exports import write_arxels_obj, write_preview, write_toolpath_obj
 from arxeld.design.toolpath import build, check_volume, gcode
@@ -40,10 +41,8 @@ def arxel_toolpath(job, grid, out_dir, cancel):
         raise ArxelError(job.path, f"print.gcode line {first.line}", f"the audit of the planned G-code found "
                          f"{len(findings)} problem(s), first: {first.kind}: {first.detail}",
                          "this is a planner bug: please report it with the job; nothing was written")
-    path = out_dir / facts.PRINT_GCODE
-    tmp = path.with_suffix(".gcode.tmp")
-    tmp.write_text(text, encoding="ascii")
-    tmp.replace(path)
+    with replacing(out_dir / facts.PRINT_GCODE) as tmp:
+        tmp.write_text(text, encoding="ascii")
     out = job.job.output
     if out.obj:
         write_toolpath_obj(tp, grid, out_dir / facts.TOOLPATH_OBJ)

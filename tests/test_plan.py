@@ -208,3 +208,24 @@ def test_ctrl_c_stops_arxelctl_plan_with_130_and_writes_nothing(tmp_path):
     assert "interrupted (Ctrl-C)" in stderr and "Traceback" not in stderr
     assert time.monotonic() - t0 < 20  # stopped at a check, not at the end
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_ctrl_c_while_grid_json_is_written_leaves_no_file_at_all(tmp_path):
+    from arxeld.facts import GRID_JSON
+    from arxeld.job import load_job
+    from arxeld.pipeline import run
+    from arxeld.pluginmanager import make_plugin_manager
+
+    out, seen = tmp_path / "out", []
+
+    def progress(stage, done, steps):
+        if stage == GRID_JSON and done > 6:  # after grid.json's chunk was written, before it is renamed
+            seen.append(sorted(p.name for p in out.iterdir()))
+            raise KeyboardInterrupt
+
+    try:
+        run(load_job(EXAMPLES / "ulna" / "job.yaml"), make_plugin_manager(entry_points=False), out, progress=progress)
+    except KeyboardInterrupt:
+        pass
+    assert seen and "grid.tmp.json" in seen[0] and "print.gcode" in seen[0]  # the interrupt came mid-write
+    assert list(out.iterdir()) == []  # neither the half file nor the finished ones stay

@@ -23,6 +23,7 @@ from typing import IO, Any
 
 import yaml
 
+from ..atomic import replacing
 from ..errors import ArxelError
 from ..facts import PRINT_GCODE, REPORT_JSON
 from ..job import load_job
@@ -144,14 +145,14 @@ def call(where: Path | Target, method: str, path: str, body: dict | None = None,
 
 
 def download(where: Path | Target, path: str, dest: Path, timeout: float = 30.0) -> None:
-    """Stream a raw download to ``dest`` (written beside it first, then renamed)."""
-    part = dest.with_name(dest.name + ".part")
-    with part.open("wb") as sink:
-        status, raw = _exchange(where, "GET", path, None, None, timeout, sink=sink)
-    if status != 200:
-        part.unlink(missing_ok=True)
-        _decode(where, status, raw)
-    part.replace(dest)
+    """Stream a raw download to ``dest`` (written beside it first, then renamed; a refusal or
+    a dropped connection leaves nothing)."""
+    with replacing(dest) as part:
+        with part.open("wb") as sink:
+            status, raw = _exchange(where, "GET", path, None, None, timeout, sink=sink)
+        if status != 200:
+            _decode(where, status, raw)  # the daemon's refusal, as one line
+            raise ArxelError(_target(where), None, f"the download answered HTTP {status}", None)
 
 
 def _upload_name(i: int, path: Path) -> str:

@@ -29,6 +29,7 @@ import serial
 import typer
 import yaml
 
+from ..atomic import replacing
 from ..errors import ArxelError
 from ..facts import ERROR_TXT, FINAL_STATES, PRINT_GCODE, REPORT_JSON
 from ..gcode.protocol import LinkSettings
@@ -102,9 +103,8 @@ def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, m
         """For ``arxelctl submit --follow``: the stage, at most 5 times a second, replaced atomically."""
         if time.monotonic() - last[0] >= 0.2:
             last[0] = time.monotonic()
-            tmp = out / (PLAN_PROGRESS + ".tmp")
-            tmp.write_text(json.dumps({"stage": stage, "done": done, "steps": steps}))
-            tmp.replace(out / PLAN_PROGRESS)
+            with replacing(out / PLAN_PROGRESS) as tmp:
+                tmp.write_text(json.dumps({"stage": stage, "done": done, "steps": steps}))
 
     try:
         job = load_job(job_file, limits=PlanLimits(max_cells, max_leaves), confine_to=upload)

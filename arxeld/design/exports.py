@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import replacing
 from ..grid import UNIT_CORNERS
 from .toolpath import TRAVEL, Toolpath
 
@@ -28,9 +29,8 @@ def _leaf_level_per_move(tp: Toolpath, grid) -> np.ndarray:
 
 
 def _write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text, encoding="ascii")
-    tmp.replace(path)
+    with replacing(path) as tmp:
+        tmp.write_text(text, encoding="ascii")
 
 
 def write_toolpath_obj(tp: Toolpath, grid, path: Path) -> None:
@@ -110,8 +110,7 @@ def write_preview(tp: Toolpath, grid, path: Path) -> str | None:
     side.set_aspect("equal")
     side.set_xlabel("Y mm"), side.set_ylabel("Z mm"), side.set_title("side view (along X)")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp)
+    with replacing(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
-    tmp.replace(path)
     return None
