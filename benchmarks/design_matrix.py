@@ -9,6 +9,12 @@ refused (at which stage, and the first line of why), fidelity, density and opaci
 configurations used, the design's pieces against the mesh's, audit findings, estimated
 print time, travel per printed mm and plan seconds.
 
+Travel per printed mm is read off each case's G-code (``travel_per_printed_mm``): over the
+whole file (homing and the start and end blocks included, as the report's
+``path.travel_mm``), and over the print itself, from the first printed move to the last,
+which is what the print order decides (the homing travels are the same for every order,
+and dominate a small part's).
+
 Each case runs the pipeline in this process (as ``arxelctl plan`` does) with a timeout:
 a timer sets the run's cancel token, which the stages check between chunks. Fields that
 another stage may or may not report (``solve.density_error``, ``solve.opacity_error``) are
@@ -33,7 +39,9 @@ import numpy as np
 import trimesh
 import yaml
 
+from arxeld import facts
 from arxeld.errors import ArxelError, CancelToken
+from arxeld.gcode.replay import Parser
 from arxeld.job import PlanLimits, load_job
 from arxeld.pipeline import run
 from arxeld.pluginmanager import make_plugin_manager
@@ -124,7 +132,23 @@ def plan(job_file: Path, out: Path, timeout: float) -> dict:
                 "seconds": time.perf_counter() - t0}
     finally:
         timer.cancel()
-    return {"status": "planned", "report": report, "seconds": time.perf_counter() - t0}
+    gcode = out / facts.PRINT_GCODE
+    figures = travel_per_printed_mm(gcode, job.profile) if gcode.exists() else {}
+    return {"status": "planned", "report": report, "seconds": time.perf_counter() - t0, "travel": figures}
+
+
+def travel_per_printed_mm(gcode: Path, profile) -> dict:
+    """Travel per printed mm over the whole file and over the print (first to last printed move)."""
+    rp = Parser.for_profile(profile).parse(gcode.read_bytes())
+    length = np.linalg.norm(np.diff(rp.points, axis=0), axis=1)
+    ext = rp.extruding
+    printed = float(length[ext].sum())
+    if printed == 0:
+        return {}
+    on = np.flatnonzero(ext)
+    span = slice(on[0], on[-1] + 1)
+    return {"whole": round(float(length[~ext].sum()) / printed, 3),
+            "print": round(float(length[span][~ext[span]].sum()) / printed, 3)}
 
 
 def row(mesh: Mesh, resolution: float, level: int, profile: str, result: dict) -> dict:
@@ -146,6 +170,7 @@ def row(mesh: Mesh, resolution: float, level: int, profile: str, result: dict) -
         "audit_findings": sum(int(audit.get(k, 0)) for k in ("collisions", "floating", "outside")) if audit else None,
         "print_s": est.get("print_s"),
         "travel_per_printed_mm": round(travel / printed, 3) if printed else None,
+        "print_travel_per_printed_mm": (result.get("travel") or {}).get("print"),
         "plan_s": round(result["seconds"], 2),
         "warnings": len(r.get("warnings") or []),
     }
@@ -163,7 +188,7 @@ def _cell(v, digits: int = 3) -> str:
 
 def markdown(rows: list[dict], notes: list[str]) -> str:
     head = ["mesh", "R", "lvl", "profile", "result", "fidelity", "dens. err", "opac. err", "configs", "parts/mesh",
-            "audit", "print min", "travel/mm", "plan s"]
+            "audit", "print min", "travel/mm", "in print", "plan s"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for x in rows:
         if x["status"] == "planned":
@@ -177,7 +202,9 @@ def markdown(rows: list[dict], notes: list[str]) -> str:
         out.append("| " + " | ".join([x["mesh"], f"{x['R_mm']:g}", str(x["level"]), x["profile"], result,
                                       _cell(x["fidelity"]), _cell(x["density_error"]), _cell(x["opacity_error"]),
                                       _cell(x["configurations_used"]), parts, _cell(x["audit_findings"]),
-                                      _cell(minutes), _cell(x["travel_per_printed_mm"]), _cell(x["plan_s"])]) + " |")
+                                      _cell(minutes), _cell(x["travel_per_printed_mm"]),
+                                      _cell(x["print_travel_per_printed_mm"]),
+                                      _cell(x["plan_s"])]) + " |")
     return "\n".join(out + [""] + [f"- {n}" for n in notes]) + "\n"
 
 

@@ -20,6 +20,7 @@ from arxeld.geometry.parts import bridge, cell_share, count_parts, surface_cells
 from arxeld.job import load_job
 from arxeld.pipeline import run
 from arxeld.pluginmanager import make_plugin_manager
+from arxeld.profile import builtin_path, load_profile
 
 from conftest import EXAMPLES
 
@@ -260,3 +261,20 @@ def test_design_matrix_rows_read_reports_defensively(tmp_path):
     assert refused["status"] == "refused" and refused["stage"] == "discretise" and "scale" in refused["why"]
     table = dm.markdown([planned, refused], ["a note"])
     assert table.count("\n| ") == 2 and "refused at discretise" in table and "- a note" in table
+
+
+def test_design_matrix_counts_travel_over_the_print_apart_from_homing(tmp_path):
+    """Travel per printed mm over the print runs from the first printed move to the last:
+    the travel from home (the top of the build volume) and back is left out of it."""
+    dm = _design_matrix()
+    profile = load_profile(builtin_path("anycubic-kossel"))
+    top = profile.machine.build_height_mm
+    gcode = tmp_path / "print.gcode"
+    gcode.write_text("G28\nG1 X0 Y0 Z0.2 F6000\nG1 X10 Y0 Z0.2 E1 F300\nG1 X10 Y0 Z1.2 F6000\n"
+                     "G1 X10 Y5 Z1.2\nG1 X10 Y5 Z0.2\nG1 X20 Y5 Z0.2 E2 F300\nG1 X20 Y5 Z10 F6000\nG28\n")
+    figures = dm.travel_per_printed_mm(gcode, profile)
+    assert figures["print"] == pytest.approx(7.0 / 20.0, abs=1e-3)  # up 1, over 5, down 1 between the strokes
+    # Down from home to the first stroke; after the last, up 9.8 mm, then G28: up to the top
+    # and over to the centre.
+    homing = (top - 0.2) + 9.8 + (top - 10.0) + float(np.hypot(20.0, 5.0))
+    assert figures["whole"] == pytest.approx((7.0 + homing) / 20.0, abs=1e-3)
