@@ -348,6 +348,24 @@ def test_the_session_cookie_stands_for_the_token_and_changes_need_the_page_heade
     assert fetch(port, "GET", "/jobs", jar)[0] == 200  # a session already made still works
 
 
+
+def test_wrong_tokens_in_headers_and_logins_share_one_limit_per_address(host):
+    """A guesser gets ten wrong tokens a minute in all, whether it sends them in X-Api-Key,
+    in Authorization: Bearer or to the login: then even the right token gets a 429 from its
+    address, and the owner elsewhere is not locked out."""
+    port = host().port
+    as_json = {"Content-Type": "application/json"}
+    guesser = "127.0.0.4"
+    tries = [fetch(port, "GET", "/jobs", {"X-Api-Key": f"guess-{i}"}, source=guesser)[0] for i in range(4)]
+    tries += [fetch(port, "GET", "/jobs", {"Authorization": f"Bearer guess-{i}"}, source=guesser)[0] for i in range(3)]
+    tries += [fetch(port, "POST", "/session", as_json, b'{"token": "guess"}', source=guesser)[0] for _ in range(3)]
+    assert tries == [401] * 10
+    assert fetch(port, "GET", "/jobs", {"X-Api-Key": TOKEN}, source=guesser)[0] == 429
+    assert fetch(port, "POST", "/session", as_json, b'{"token": "' + TOKEN.encode() + b'"}', source=guesser)[0] == 429
+    assert fetch(port, "GET", "/jobs", {"X-Api-Key": TOKEN}, source="127.0.0.5")[0] == 200
+    assert fetch(port, "GET", "/jobs", source="127.0.0.6")[0] == 401  # no token at all is no guess
+    assert all(fetch(port, "GET", "/jobs", source="127.0.0.6")[0] == 401 for _ in range(12))
+
 def test_without_the_token_a_flood_cannot_lock_out_the_socket_or_a_client_with_it(host):
     import socket as pysocket
 

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import ArxelError, HttpError
-from .auth import authorise, refuse_foreign_page
+from .auth import Guesses, authorise, refuse_foreign_page
 
 SQLITE_MAX_ID = 2**63 - 1
 UNTRUSTED_BODY = 4096  # the most a request without the token may send: a login, or a refusal's body
@@ -163,14 +163,16 @@ class ApiServer:
     """The selector loop and the worker pool; ``routes`` is the API."""
 
     def __init__(self, listeners: list[tuple[socket.socket, str | None]], routes: list[Route], spool_dir: Path,
-                 limits: ServerLimits = ServerLimits()):
-        """``listeners``: (listening socket, the token its clients must send, or None for none)."""
+                 limits: ServerLimits = ServerLimits(), guesses: Guesses | None = None):
+        """``listeners``: (listening socket, the token its clients must send, or None for none);
+        ``guesses``: the wrong tokens per address, shared with the routes' login."""
         self.listeners = {sock: token for sock, token in listeners}
         for sock in self.listeners:
             sock.setblocking(False)
         self.routes = routes
         self.spool_dir = spool_dir
         self.limits = limits
+        self.guesses = guesses or Guesses()
         self._sel = selectors.DefaultSelector()
         self._conns: dict[int, _Conn] = {}
         self._pool = ThreadPoolExecutor(limits.workers, thread_name_prefix="api")
@@ -344,7 +346,7 @@ class ApiServer:
             public = any(r.public and r.method == method and r.pattern.match(path) for r in self.routes)
             refuse_foreign_page(headers, method)
             if conn.token is not None and not public:
-                authorise(headers, method, conn.token)
+                authorise(headers, method, conn.token, conn.peer, self.guesses)
                 conn.trusted = True
             conn.route, conn.params = route_for(self.routes, method, path)
         except HttpError as err:

@@ -29,19 +29,51 @@ if TYPE_CHECKING:
 COOKIE = "arxeld_session"
 PAGE_HEADER = ("x-requested-with", "arxeld")
 SAFE_METHODS = frozenset({"GET", "HEAD"})
-# Wrong tokens from one address at POST /session before it answers 429 to that address: a
-# guesser gets 10 tries a minute, a person who mistypes never notices, and a guesser
-# elsewhere cannot lock the owner out. At most MAX_PEERS addresses are remembered.
+# Wrong tokens from one address, in a header or at POST /session, before the listener answers
+# 429 to that address: a guesser gets 10 tries a minute, a person who mistypes never notices,
+# and a guesser elsewhere cannot lock the owner out. At most MAX_PEERS addresses are remembered.
 MAX_FAILURES, FAILURE_WINDOW_S, MAX_PEERS = 10, 60.0, 1024
 
 
-def token_matches(headers: dict[str, str], token: str) -> bool:
-    """Whether the request carries ``token`` in a header, compared in constant time."""
+class Guesses:
+    """Wrong tokens per client address over the last ``FAILURE_WINDOW_S``: one count for the
+    header and the login, so a guesser cannot spend ten tries on each."""
+
+    def __init__(self) -> None:
+        self._failures: OrderedDict[str, deque[float]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _recent(self, peer: str, now: float) -> deque[float]:
+        failures = self._failures.setdefault(peer, deque())
+        self._failures.move_to_end(peer)
+        while failures and now - failures[0] > FAILURE_WINDOW_S:
+            failures.popleft()
+        while len(self._failures) > MAX_PEERS:
+            self._failures.popitem(last=False)
+        return failures
+
+    def check(self, peer: str, given: bytes, token: str) -> bool:
+        """Whether ``given`` is ``token`` (in constant time), counting a wrong one against
+        ``peer``; a 429 while ``peer`` has used up its tries, before comparing anything."""
+        now = time.monotonic()
+        with self._lock:
+            failures = self._recent(peer, now)
+            if len(failures) >= MAX_FAILURES:
+                raise HttpError(429, f"{MAX_FAILURES} wrong tokens from this address in the last minute; "
+                                "wait a minute and try again")
+            if hmac.compare_digest(given, token.encode()):
+                return True
+            failures.append(now)
+            return False
+
+
+def _header_token(headers: dict[str, str]) -> str | None:
+    """The token the request sends in a header, or None if it sends none."""
     given = headers.get("x-api-key")
     if given is None:
         scheme, _, value = headers.get("authorization", "").partition(" ")
-        given = value.strip() if scheme.lower() == "bearer" else ""
-    return hmac.compare_digest(given.encode(), token.encode())
+        given = value.strip() if scheme.lower() == "bearer" else None
+    return given
 
 
 def session_value(token: str) -> str:
@@ -60,9 +92,11 @@ def _sessions(headers: dict[str, str]) -> list[str]:
     return values
 
 
-def authorise(headers: dict[str, str], method: str, token: str) -> None:
-    """Refuse a request on the TCP listener that has neither the token nor a valid session."""
-    if token_matches(headers, token):
+def authorise(headers: dict[str, str], method: str, token: str, peer: str, guesses: Guesses) -> None:
+    """Refuse a request on the TCP listener that has neither the token nor a valid session.
+    A token in a header counts against ``peer``'s tries when it is wrong."""
+    given = _header_token(headers)
+    if given is not None and guesses.check(peer, given.encode("utf-8", "surrogatepass"), token):
         return
     valid = session_value(token).encode()
     if any(hmac.compare_digest(given.encode(), valid) for given in _sessions(headers)):
@@ -96,9 +130,8 @@ def set_cookie(token: str | None) -> str:
 class Logins:
     """``POST /session``: the token for a cookie, with a cap on wrong guesses per address."""
 
-    def __init__(self) -> None:
-        self._failures: OrderedDict[str, deque[float]] = OrderedDict()
-        self._lock = threading.Lock()
+    def __init__(self, guesses: Guesses) -> None:
+        self.guesses = guesses
 
     def login(self, req: Request) -> str:
         """The Set-Cookie header for a right token; an HttpError for a wrong one.
@@ -114,18 +147,6 @@ class Logins:
         token = req.listener_token
         if token is None:
             return set_cookie(None)  # the Unix socket: nothing to prove
-        now = time.monotonic()
-        with self._lock:
-            failures = self._failures.setdefault(req.peer, deque())
-            self._failures.move_to_end(req.peer)
-            while failures and now - failures[0] > FAILURE_WINDOW_S:
-                failures.popleft()
-            if len(failures) >= MAX_FAILURES:
-                raise HttpError(429, f"{MAX_FAILURES} wrong tokens from this address in the last minute; "
-                                "wait a minute and try again")
-            if hmac.compare_digest(body["token"].encode("utf-8", "surrogatepass"), token.encode()):
-                return set_cookie(token)
-            failures.append(now)
-            while len(self._failures) > MAX_PEERS:
-                self._failures.popitem(last=False)
+        if self.guesses.check(req.peer, body["token"].encode("utf-8", "surrogatepass"), token):
+            return set_cookie(token)
         raise HttpError(401, "wrong token: it is in the daemon's --token-file")

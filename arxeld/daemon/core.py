@@ -26,6 +26,7 @@ from ..job import PlanLimits
 from ..profile import load_profile
 from . import paths
 from .api import ApiServer, ServerLimits, tcp_listener, unix_listener
+from .auth import Guesses
 from .config import DEFAULT_PATH, DaemonConfig, load_config, read_token
 from .events import EventBus, StreamLimits
 from .intake import Intake
@@ -47,6 +48,7 @@ class Daemon:
         self._lock_file = self._take_lock(state_dir)  # before anything else is touched
         self.profile = load_profile(config.profile, base_dir=Path.cwd(), key="profile")
         self.token = read_token(config.token_file) if config.listen else None
+        self.guesses = Guesses()  # wrong tokens per address, for the API's header and the page's login
         self._tcp = None
         if config.listen:
             try:
@@ -121,7 +123,7 @@ class Daemon:
         self.socket.unlink(missing_ok=True)  # ours: the state lock says no other daemon runs here
         listener = unix_listener(self.socket, self.server_limits.backlog)
         listeners = [(listener, None)] + ([(self._tcp, self.token)] if self._tcp else [])
-        server = ApiServer(listeners, routes(self), self.spool_dir, self.server_limits)
+        server = ApiServer(listeners, routes(self), self.spool_dir, self.server_limits, self.guesses)
         api = threading.Thread(target=server.serve_forever, name="api", daemon=True)
         api.start()
         self.notify.send(READY="1", STATUS=f"listening on {self.socket}"

@@ -199,7 +199,7 @@ OPERATIONS: dict[tuple[str, str], dict[str, Any]] = {
     ("GET", "/ui/{name}"): {"summary": "A file of the web page", "reply": "page"},
     ("POST", "/session"): {"summary": "Trade the token for the page's session cookie (HttpOnly, SameSite=Strict); "
                                       "changes made with it need X-Requested-With: arxeld. 429 after 10 wrong tokens "
-                                      "in a minute", "request": "Login", "reply": "Session",
+                                      "from one address in a minute, here or in headers", "request": "Login", "reply": "Session",
                            "example": {"session": True}},
     ("DELETE", "/session"): {"summary": "End the page's session (the cookie is cleared)", "reply": "Session",
                              "example": {"session": False}},

@@ -37,7 +37,7 @@ def _json_to(fn):
 def routes(d: "Daemon") -> list[Route]:
     """Every endpoint the daemon serves."""
     q, jobs, printer, manual = d.queue, d.jobs, d.printer, d.manual
-    page, logins = WebPage(), Logins()
+    page, logins = WebPage(), Logins(d.guesses)
     slicer = SlicerUpload(d.intake)
 
     def pause(job_id: int) -> dict:
