@@ -1,8 +1,9 @@
 """Results that cost seconds, kept on disk between processes.
 
-Measuring a grammar's slab pitch under a hot end takes seconds and depends only on the
-grammar, the profile, the edge and arxeld's own code; every ``arxelctl plan`` and every plan
-of the daemon's planner (a fresh process each) would otherwise measure it again. An entry
+Measuring a grammar's slab pitch under a hot end, and building the solver's relation tables,
+take seconds and depend only on the grammar, the profile, the sizes and arxeld's own code;
+every ``arxelctl plan`` and every plan of the daemon's planner (a fresh process each) would
+otherwise compute them again. An entry
 is a JSON file named by a hash of its inputs and of the source of the whole package, so an
 upgrade or an edit never reads an answer the old code gave. Where no folder can be written
 (a read-only home), nothing is kept and nothing fails.
@@ -48,28 +49,50 @@ def code_version() -> str:
     return h.hexdigest()[:16]
 
 
-def remembered(kind: str, inputs: str, compute: Callable[[], Any], valid: Callable[[Any], bool]) -> Any:
-    """``compute()``'s JSON-able result for ``inputs``, from the cache when this code has
-    computed it before and the stored value is ``valid``."""
+def _file(kind: str, inputs: str) -> tuple[Path, str] | None:
     where = folder()
-    name = hashlib.sha256(f"{kind}\0{code_version()}\0{inputs}".encode()).hexdigest()[:32] + ".json"
-    if where is not None:
+    if where is None:
+        return None
+    return where, hashlib.sha256(f"{kind}\0{code_version()}\0{inputs}".encode()).hexdigest()[:32] + ".json"
+
+
+def recall(kind: str, inputs: str, valid: Callable[[Any], bool]) -> Any:
+    """The value kept for ``inputs`` by this code, if there is one and it is ``valid``; else None."""
+    place = _file(kind, inputs)
+    if place is not None:
         try:
-            value = json.loads((where / name).read_text(encoding="utf-8"))
+            value = json.loads((place[0] / place[1]).read_text(encoding="utf-8"))
             if valid(value):
                 return value
         except (OSError, ValueError):
-            pass  # not there yet, or a torn or foreign file: compute it again
-    value = compute()
-    if where is not None:
-        tmp = None
-        try:
-            where.mkdir(mode=0o700, parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=where, prefix=".tmp-")
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(value, f)
-            os.replace(tmp, where / name)  # whole or not at all: a reader never sees half a file
-        except OSError:
-            if tmp is not None:
-                Path(tmp).unlink(missing_ok=True)
+            pass  # not there yet, or a torn or foreign file
+    return None
+
+
+def keep(kind: str, inputs: str, value: Any) -> None:
+    """Keep the JSON-able ``value`` for ``inputs``, whole or not at all: a reader never sees
+    half a file, and a folder that cannot be written keeps nothing."""
+    place = _file(kind, inputs)
+    if place is None:
+        return
+    where, name = place
+    tmp = None
+    try:
+        where.mkdir(mode=0o700, parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=where, prefix=".tmp-")
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(value, f)
+        os.replace(tmp, where / name)
+    except OSError:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+
+
+def remembered(kind: str, inputs: str, compute: Callable[[], Any], valid: Callable[[Any], bool]) -> Any:
+    """``compute()``'s JSON-able result for ``inputs``, from the cache when this code has
+    computed it before and the stored value is ``valid``."""
+    value = recall(kind, inputs, valid)
+    if value is None:
+        value = compute()
+        keep(kind, inputs, value)
     return value

@@ -61,13 +61,16 @@ def _reranked(grid, layout: Layout, tables: PairTables) -> tuple[list, list, np.
 @hookimpl
 def arxel_solve(job, grid, progress, cancel):
     layout, relations = plan_relations(job, grid)
-    ranked, fallback, classes = _reranked(grid, layout, relations.tables)
     try:
-        sol = solve(layout, relations, ranked, classes, fallback, progress=progress, cancel=cancel)
-    except Unsolvable as exc:
-        raise unsolvable_error(job.path, grid, exc) from None
-    fitter = Fitter(relations, sol.shape_rotation)
-    raised = polish(fitter, grid.ranked, grid.leaf_class, layout.by_position, cancel=cancel)
+        ranked, fallback, classes = _reranked(grid, layout, relations.tables)
+        try:
+            sol = solve(layout, relations, ranked, classes, fallback, progress=progress, cancel=cancel)
+        except Unsolvable as exc:
+            raise unsolvable_error(job.path, grid, exc) from None
+        fitter = Fitter(relations, sol.shape_rotation)
+        raised = polish(fitter, grid.ranked, grid.leaf_class, layout.by_position, cancel=cancel)
+    finally:
+        relations.tables.keep()  # what was built holds whether the search ended or not
     sr = np.array(fitter.sr, dtype=np.int64)
     fields = grid.leaves.fields
     fields["shape"][:] = sr // 4

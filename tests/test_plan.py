@@ -280,3 +280,37 @@ def test_the_slab_pitch_is_measured_once_and_kept_on_disk_for_this_code_only(tmp
     monkeypatch.setattr(cache, "code_version", lambda: "other code")
     assert slabs.measure(grammar, profile, 8.0) == first and len(list((tmp_path / "cache").glob("*.json"))) == 2
     slabs._measured.clear()
+
+
+def test_the_relation_tables_are_kept_on_disk_and_a_new_process_plans_the_same_without_building_them(
+        tmp_path, monkeypatch):
+    """The second plan reads the solver's relation tables (and the slab pitch) from the cache
+    instead of building them: it checks no pair of shapes, and its G-code is the same. A torn
+    or foreign record is built again, to the same G-code."""
+    from arxeld import pipeline
+    from arxeld.design import slabs, solver
+    from arxeld.job import load_job
+    from arxeld.pluginmanager import make_plugin_manager
+
+    monkeypatch.setenv("ARXELD_CACHE_DIR", str(tmp_path / "cache"))
+    checks = []
+    real = solver.hit_pairs
+    monkeypatch.setattr(solver, "hit_pairs", lambda *a, **k: checks.append(1) or real(*a, **k))
+    job = load_job(EXAMPLES / "ulna" / "job.yaml")
+
+    def plan(out: str) -> tuple[int, bytes]:
+        solver.PairTables._kept.clear()  # as in a new process
+        slabs._measured.clear()
+        checks.clear()
+        pipeline.run(job, make_plugin_manager(entry_points=False), tmp_path / out)
+        return len(checks), (tmp_path / out / "print.gcode").read_bytes()
+
+    built, gcode = plan("first")
+    assert built > 0
+    assert plan("second") == (0, gcode)
+    kept = [f for f in (tmp_path / "cache").glob("*.json") if f.stat().st_size > 1000]
+    assert len(kept) == 1 and len(json.loads(kept[0].read_text())["tables"]) > 10
+    for foreign in ("{", '{"self_ok": [], "tables": []}', '{"self_ok": [[8, -1]], "tables": []}'):
+        kept[0].write_text(foreign)
+        again, same = plan("again")
+        assert again > 0 and same == gcode, foreign

@@ -28,8 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ArxelError
 from scipy.spatial import cKDTree
+
+from .. import cache
+from ..errors import ArxelError
 
 from ..geometry.nozzle import Nozzle, Samples, hit_pairs, merge_collinear, sample_moves
 from .wire import Templates
@@ -226,19 +228,34 @@ class PairTables:
     @classmethod
     def of(cls, templates: Templates, nozzle: Nozzle, unit_mm: float, heights: dict[int, int],
            slab: int) -> "PairTables":
-        """Tables for a grid, kept across plans in this process: the same grammar, wire, slab
-        pitches, hot end and sizes give the same tables (the daemon and the tests plan many
-        grids alike, and building tables is most of a small plan's solve)."""
+        """Tables for a grid, kept across plans in this process and, once ``keep`` is called,
+        on disk (``arxeld.cache``): the same grammar, wire, slab pitches, hot end and sizes
+        give the same tables (the daemon plans each job in a new process, and building tables
+        is most of a small plan's solve)."""
         key = (templates.grammar.fingerprint, templates.wire, tuple(sorted(templates.pitches.items())), nozzle,
                float(unit_mm), tuple(sorted(heights.items())), int(slab))
         if key not in cls._kept:
             if len(cls._kept) >= 8:
                 cls._kept.pop(next(iter(cls._kept)))
-            cls._kept[key] = cls(templates, nozzle, unit_mm, sorted(heights), heights, slab)
+            inputs = repr((key[0], templates.wire.model_dump_json(), key[2:]))
+            n, widths = len(templates.grammar.shapes), sorted(int(w) for w in heights)
+            known = cache.recall(TABLES_KIND, inputs, lambda v: _valid_kept(v, n, widths))
+            cls._kept[key] = cls(templates, nozzle, unit_mm, widths, heights, slab, known=known)
+            cls._kept[key]._inputs = inputs
         return cls._kept[key]
 
+    def keep(self) -> None:
+        """Write the tables built so far to the disk cache, if this process built new ones."""
+        if self._inputs is not None and len(self._tables) > self._kept_count:
+            cache.keep(TABLES_KIND, self._inputs, {
+                "self_ok": [[w, m] for w, m in self.self_ok.items()],
+                "tables": [[w_e, w_c, *map(int, offset), int(phase), bool(e_first), forbid, support]
+                           for (w_e, w_c, offset, phase, e_first), (forbid, support) in self._tables.items()]})
+            self._kept_count = len(self._tables)
+
     def __init__(self, templates: Templates, nozzle: Nozzle, unit_mm: float, widths,
-                 heights: dict[int, int] | None = None, slab: int | None = None):
+                 heights: dict[int, int] | None = None, slab: int | None = None, known: dict | None = None):
+        """``known``: tables this code built before for the same inputs (``keep``'s record)."""
         self.nozzle = nozzle
         self.unit_mm = unit_mm
         self.heights = {int(w): int((heights or {}).get(w, w)) for w in widths}  # piece height per width
@@ -255,7 +272,11 @@ class PairTables:
                 smp = sample_moves(pts[:-1], pts[1:])
                 per.append((smp, t.piece[cut[:-1]][smp.move], pts[0]))
             self.shapes[w] = per
-        self._tables: dict[tuple, tuple[list[int], list[int]]] = {}
+        self._tables: dict[tuple, tuple[list[int], list[int]]] = {
+            (w_e, w_c, (ox, oy, oz), phase, e_first): (forbid, support)
+            for w_e, w_c, ox, oy, oz, phase, e_first, forbid, support in (known or {}).get("tables", [])}
+        self._kept_count = len(self._tables)
+        self._inputs: str | None = None  # what ``of`` keeps these tables on disk by
         # How far any commanded point leaves its own cube, at any width (plus a hair).
         self.pad_mm = 1e-6 + max((float(max(-smp.points.min(), (smp.points - w * unit_mm).max(), 0.0))
                                   for w, per in self.shapes.items() for smp, *_ in per), default=0.0)
@@ -284,7 +305,8 @@ class PairTables:
                 # In the shape's own order a descent comes just before its piece's first move.
                 time = np.concatenate([smp.move, smp.move[starts][which] - 0.5])
                 self.tips[w].append((both, np.concatenate([piece, piece[starts][which]]), entry, time))
-        self.self_ok = {w: self._self_ok(w) for w in widths}
+        self_ok = dict(known["self_ok"]) if known else {}
+        self.self_ok = {w: self_ok[w] if w in self_ok else self._self_ok(w) for w in widths}
 
     def _self_ok(self, w: int) -> int:
         """Bitmask of shapes that do not hit themselves at width ``w``. A piece begins after a
@@ -348,6 +370,28 @@ class PairTables:
         tables = ([_mask(row) for row in collide], [_mask(row) for row in touch])
         self._tables[key] = tables
         return tables
+
+
+TABLES_KIND = "relation-tables"
+
+
+def _valid_kept(value, n_shapes: int, widths: list[int]) -> bool:
+    """Whether a record read from the disk cache has ``keep``'s form for these tables: masks
+    over ``n_shapes`` shapes, for these widths only (anything else is built again)."""
+    def mask(m) -> bool:
+        return type(m) is int and 0 <= m < 1 << n_shapes
+
+    def masks(row) -> bool:
+        return isinstance(row, list) and len(row) == n_shapes and all(map(mask, row))
+
+    try:
+        ok = [w for w, m in value["self_ok"] if type(w) is int and mask(m)]
+        rows = value["tables"]
+        return sorted(ok) == widths and len(value) == 2 and all(
+            len(r) == 9 and r[0] in widths and r[1] in widths and all(type(v) is int for v in r[2:6])
+            and type(r[6]) is bool and masks(r[7]) and masks(r[8]) for r in rows)
+    except (TypeError, KeyError, ValueError):
+        return False
 
 
 def _stack(per_shape: list, shift) -> dict:
