@@ -32,6 +32,7 @@ import tracemalloc
 import pytest
 
 from arxeld.daemon import octoprint, openapi
+from arxeld.profile import load_profile
 
 from test_daemon import HOST_COMMANDS, daemon, free_port, mock_printer, poll  # noqa: F401 (fixtures, shared)
 
@@ -403,6 +404,20 @@ def test_what_cura_polls_follows_the_printer_idle_printing_and_without_a_link(ho
     status, body = api(port, "GET", "/api/printer")
     assert status == 409 and "not operational" in body["error"]
     assert api(port, "GET", "/api/job")[1]["state"] == "Offline"
+    # Read on connecting, with or without a printer: Cura shows an error answer to it as an error.
+    status, body = api(port, "GET", "/api/settings")
+    check(body, "OctoPrintSettings")
+    assert status == 200 and body["feature"]["sdSupport"] is False and body["webcam"]["streamUrl"] == ""
+    status, body = api(port, "GET", "/api/printerprofiles")
+    check(body, "OctoPrintProfiles")
+    (profile,) = body["profiles"].values()
+    mine = load_profile(d.api("GET", "/status")["profile"])
+    assert status == 200 and profile["current"] and profile["name"] == mine.name
+    assert profile["volume"]["width"] == 2 * mine.machine.build_radius_mm == profile["volume"]["depth"]
+    assert profile["volume"]["height"] == mine.machine.build_height_mm and profile["volume"]["origin"] == "center"
+    assert profile["extruder"] == {"count": 1, "offsets": [[0.0, 0.0]], "nozzleDiameter": mine.nozzle.diameter_mm,
+                                   "sharedNozzle": False}
+    assert send(port, b"GET /api/settings HTTP/1.1\r\nHost: x\r\n\r\n")[0] == 401
     d.stop()
     mock, tty, log = start_mock(tmp_path, "speedup=5")
     try:

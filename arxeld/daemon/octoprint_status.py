@@ -1,10 +1,14 @@
-"""What slicers poll of an OctoPrint host: ``GET /api/printer`` and ``GET /api/job``.
+"""What slicers read of an OctoPrint host: ``GET /api/printer``, ``/api/job``, ``/api/settings``
+and ``/api/printerprofiles``.
 
 Cura's OctoPrint plugin takes a printer as online, and offers to print at once, only while
 ``/api/printer`` answers with state flags and temperatures and ``/api/job`` with a state
 ("Operational" when idle); PrusaSlicer polls neither. Both answers are the daemon's own
 status (``GET /status``) in OctoPrint's field names, so there is one source of the facts.
 OctoPrint answers 409 to ``/api/printer`` when no printer is connected, and so does arxeld.
+On connecting, Cura also reads ``/api/settings`` (SD card upload, webcam) and shows any
+error answer to it as an "OctoPrint error" message; other OctoPrint clients read the
+printer's volume and extruders from ``/api/printerprofiles``. Both come from the profile.
 """
 
 from __future__ import annotations
@@ -43,3 +47,23 @@ def job(status: dict, name_of: Callable[[int], str]) -> tuple[int, dict]:
         "progress": {"completion": 100.0 * acked / total if total and acked is not None else None,
                      "printTime": progress.get("elapsed_s"), "printTimeLeft": progress.get("eta_s")},
     }
+
+
+def settings() -> tuple[int, dict]:
+    """``GET /api/settings``: what Cura reads of it. arxeld prints from the host, never from
+    an SD card, and has no webcam."""
+    return 200, {"feature": {"sdSupport": False}, "webcam": {"webcamEnabled": False, "streamUrl": ""}, "plugins": {}}
+
+
+def printer_profiles(profile) -> tuple[int, dict]:
+    """``GET /api/printerprofiles``: the one profile the daemon prints with, in OctoPrint's
+    fields (a delta's round bed, with its origin at the centre)."""
+    m, diameter = profile.machine, 2 * profile.machine.build_radius_mm
+    heated = any(p.bed_c > 0 for p in profile.heat_presets.values())
+    return 200, {"profiles": {"_default": {
+        "id": "_default", "name": profile.name, "model": profile.name, "color": "default", "current": True,
+        "default": True, "heatedBed": heated, "heatedChamber": False,
+        "volume": {"formFactor": "circular", "origin": "center", "width": diameter, "depth": diameter,
+                   "height": m.build_height_mm, "custom_box": False},
+        "extruder": {"count": 1, "offsets": [[0.0, 0.0]], "nozzleDiameter": profile.nozzle.diameter_mm,
+                     "sharedNozzle": False}}}}

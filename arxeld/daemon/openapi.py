@@ -104,6 +104,22 @@ SCHEMAS: dict[str, dict] = {
             "text": {"type": "string"}, "flags": {"type": "object", "additionalProperties": {"type": "boolean"}}}}}},
     "OctoPrintJob": {"type": "object", "required": ["state", "job", "progress"], "properties": {
         "state": {"type": "string"}, "job": {"type": "object"}, "progress": {"type": "object"}}},
+    "OctoPrintSettings": {"type": "object", "required": ["feature", "webcam"], "properties": {
+        "feature": {"type": "object", "properties": {"sdSupport": {"type": "boolean"}}},
+        "webcam": {"type": "object", "properties": {"webcamEnabled": {"type": "boolean"},
+                                                    "streamUrl": {"type": "string"}}}}},
+    "OctoPrintProfiles": {"type": "object", "required": ["profiles"], "properties": {"profiles": {
+        "type": "object", "additionalProperties": {
+            "type": "object", "required": ["id", "name", "current", "volume", "extruder"], "properties": {
+                "id": {"type": "string"}, "name": {"type": "string"}, "current": {"type": "boolean"},
+                "heatedBed": {"type": "boolean"},
+                "volume": {"type": "object", "required": ["formFactor", "origin", "width", "depth", "height"],
+                           "properties": {"formFactor": {"enum": ["circular", "rectangular"]},
+                                          "origin": {"enum": ["center", "lowerleft"]},
+                                          "width": {"type": "number"}, "depth": {"type": "number"},
+                                          "height": {"type": "number"}}},
+                "extruder": {"type": "object", "required": ["count"], "properties": {
+                    "count": {"type": "integer"}, "nozzleDiameter": {"type": "number"}}}}}}}},
     "OctoPrintUpload": {"type": "object", "required": ["done", "files", "job"], "properties": {
         "done": {"const": True}, "effectiveSelect": {"type": "boolean"}, "effectivePrint": {"type": "boolean"},
         "files": {"type": "object", "required": ["local"], "properties": {"local": {
@@ -216,6 +232,18 @@ OPERATIONS: dict[tuple[str, str], dict[str, Any]] = {
                           "reply": "OctoPrintJob", "example": {"state": "Printing", "job": {"file": {
                               "name": "cube.gcode", "origin": "local"}}, "progress": {
                               "completion": 24.0, "printTime": 61.2, "printTimeLeft": 190.0}}},
+    ("GET", "/api/settings"): {"summary": "What Cura reads of OctoPrint's settings on connecting (it shows an error "
+                                          "answer as an error): no SD card, no webcam", "reply": "OctoPrintSettings",
+                               "example": {"feature": {"sdSupport": False},
+                                           "webcam": {"webcamEnabled": False, "streamUrl": ""}, "plugins": {}}},
+    ("GET", "/api/printerprofiles"): {"summary": "The daemon's printer profile in OctoPrint's fields: a round "
+                                                 "volume centred on the bed, one extruder",
+                                      "reply": "OctoPrintProfiles", "example": {"profiles": {"_default": {
+                                          "id": "_default", "name": "anycubic-kossel", "current": True,
+                                          "heatedBed": True, "volume": {"formFactor": "circular", "origin": "center",
+                                                                        "width": 180.0, "depth": 180.0,
+                                                                        "height": 300.0},
+                                          "extruder": {"count": 1, "nozzleDiameter": 0.4}}}}},
     ("POST", "/api/files/local"): {"summary": "A slicer's upload, as OctoPrint takes it: multipart/form-data with a "
                                               "file part (a .gcode, .gco or .g) and the fields print (true: print as "
                                               "soon as the queue allows), select and path. It becomes a G-code job",

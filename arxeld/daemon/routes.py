@@ -113,4 +113,8 @@ def routes(d: "Daemon") -> list[Route]:
               "the printer's state and temperatures, as OctoPrint answers (for slicers)"),
         Route("GET", "/api/job", lambda req, p: octoprint_status.job(d.status(), lambda i: jobs.get(i)["name"]),
               "the running print, as OctoPrint answers (for slicers)"),
+        Route("GET", "/api/settings", lambda req, p: octoprint_status.settings(),
+              "what Cura reads of OctoPrint's settings: no SD card, no webcam"),
+        Route("GET", "/api/printerprofiles", lambda req, p: octoprint_status.printer_profiles(d.profile),
+              "the printer's volume and extruder, as OctoPrint answers"),
     ]
