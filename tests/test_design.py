@@ -403,6 +403,16 @@ def test_solved_fixture_is_collision_free_by_brute_force(fixture, request):
     assert p.report["audit"] == p.report["audit"] | {"collisions": 0, "floating": 0, "outside": 0}
 
 
+def test_one_size_of_arxel_prints_in_the_tallest_whole_part_of_its_edge(box_l0, box_l1):
+    """8 mm arxels alone print in three slabs of 8/3 mm under the 2.7 mm that may stand beside
+    the stock tip; beside 4 mm arxels the pitches stay powers of two of the edges, so that
+    slab boundaries fall on the faces of both (four of 2 mm)."""
+    assert box_l0.report["slabs"]["pitch_mm"] == {"8": pytest.approx(8 / 3, abs=1e-6)}
+    assert box_l0.report["slabs"]["pieces"] == {"8": 3}
+    assert box_l1.report["slabs"]["pieces"]["8"] in (4, 8) and box_l1.report["slabs"]["pieces"]["4"] in (2, 4)
+    assert box_l0.report["audit"]["collisions"] == box_l0.report["audit"]["floating"] == 0
+
+
 def test_multi_level_fixture_has_both_levels(box_l1, box_fine, ulna):
     assert box_l1.report["arxels"]["by_level"] == {"0": 44, "1": 32}
     assert box_fine.report["arxels"]["by_level"] == {"0": 10, "1": 56, "2": 64}
@@ -584,8 +594,8 @@ def test_unreachable_budget_exits_2_naming_the_limit_and_the_smallest_length(tmp
     basic = validate("basic", BASIC, 45)
     per_path = (0.4 / 1.75) ** 2
     assert basic.length[0] == 1.0
-    pieces = round(8.0 / choose(basic, load_profile("generic-marlin-delta"), 8.0))
-    assert pieces == 4  # 2 mm slabs: the tallest R/2^k under the 2.7 mm that may stand beside the tip
+    pieces = round(8.0 / choose(basic, load_profile("generic-marlin-delta"), 8.0, alone=True))
+    assert pieces == 3  # 8/3 mm slabs, in a grid of 8 mm arxels only: the tallest 8/n under the 2.7 mm beside the tip
     assert float(m[1]) == pytest.approx(18 * (8 + pieces * (0.3 + 2 * 0.6)) * per_path / 1000, abs=2e-4)
 
 

@@ -46,10 +46,12 @@ def test_cli_profiles_and_plugins_answer_json(tmp_path):
     implies = shown.pop("implies")
     assert shown == load_profile("anycubic-kossel").model_dump(mode="json")
     # What the hot end implies: 3 mm nozzle length less half a strand and the margin; posts in
-    # 1 mm slabs; the basic grammar prints all six configurations at 8 mm, in four 2 mm slabs.
+    # 1 mm slabs; the basic grammar prints all six configurations at 8 mm, in four 2 mm slabs
+    # beside smaller arxels, in three of 8/3 mm where all arxels are 8 mm.
     assert implies["tallest_beside_tip_mm"] == pytest.approx(2.7)
     assert implies["smallest_arxel_mm"] == 2.0 and "slab" in implies["smallest_why"]
-    assert implies["per_edge_mm"]["8"] == {"slab_mm": 2.0, "pieces": 4, "configurations_printing": 6, "of": 6}
+    assert implies["per_edge_mm"]["8"] == {"slab_mm": 2.0, "pieces": 4, "alone_slab_mm": 2.666667, "alone_pieces": 3,
+                                           "configurations_printing": 6, "of": 6}
     assert implies["head_reach_mm"] > 20 > implies["cone_reach_mm"]
     good = tmp_path / "mine.yaml"
     good.write_text(yaml.safe_dump(shown))

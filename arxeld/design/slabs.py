@@ -4,18 +4,21 @@ Anything printed that stands more than the nozzle length above the tip is struck
 print head (DESIGN.md, "The hot end"), so a floor is printed in slabs no taller than
 ``Profile.tallest_beside_tip_mm``. Within that bound a taller slab means fewer pieces and
 less travel, a shorter one lets the cone clear what the grammar places close together. The
-pitch is chosen by measuring, per arxel edge: among the edges R/2^k that fit under the head
-and are at least the profile's shortest slab, the tallest at which as many of the grammar's
+pitch is chosen by measuring, per arxel edge: among the pitches that fit under the head and
+are at least the profile's shortest slab, the tallest at which as many of the grammar's
 configurations as at any of them print beside copies of themselves (each unrotated shape
 clears itself, and a same-sized copy printed after it in the row, the column or on either
-diagonal). Pitches are powers of two of the edge, so slab boundaries fall on arxel faces at
-every level.
+diagonal). In a grid of several arxel sizes the pitches are the edge over powers of two, so
+slab boundaries fall on arxel faces at every level; in a grid of one size any whole part of
+the edge will do (an 8 mm arxel under a head that lets 2.7 mm stand beside the tip prints in
+three pieces of 8/3 mm, not four of 2 mm: a quarter fewer travels and joints).
 
 A grid is printed at one pitch, the shortest chosen for any of its edges (arxels no taller
 than it are one piece): a tall piece beside short ones would have its tip below everything
 they printed in the slabs it spans, and the solver would have to keep them apart (measured
 on the paper's case study on the needle profile: 8 mm pieces beside 1 mm ones end in a dead
-end, one 1 mm pitch plans at 99 % fidelity with no backtrack).
+end, one 1 mm pitch plans at 99 % fidelity with no backtrack; on the design matrix, each
+edge at up to twice the shortest pitch ends 3 of 90 cases in a dead end).
 """
 
 from __future__ import annotations
@@ -25,12 +28,13 @@ from ..geometry.nozzle import PLAN_MARGIN_MM, Nozzle
 from .wire import Templates
 
 
-def candidates(edge_mm: float, profile) -> list[float]:
-    """Pitches to try for an arxel edge, tallest first: edge/2^k under the head, down to the
-    shortest slab (or the first under the head, where the shortest slab skips them all)."""
+def candidates(edge_mm: float, profile, alone: bool = False) -> list[float]:
+    """Pitches to try for an arxel edge, tallest first: edge/2^k (edge/n for any whole n when
+    the edge is ``alone`` in its grid) under the head, down to the shortest slab (or the
+    first under the head, where the shortest slab skips them all)."""
     tallest, shortest = profile.tallest_beside_tip_mm, profile.min_slab_height_mm
-    halvings = [edge_mm / 2 ** k for k in range(40)]
-    under = [h for h in halvings if h <= tallest + 1e-9]
+    parts = range(1, 2 + int(edge_mm / shortest)) if alone else [2 ** k for k in range(40)]
+    under = [edge_mm / n for n in parts if edge_mm / n <= tallest + 1e-9]
     return [h for h in under if h >= shortest - 1e-9 or h == edge_mm] or under[:1]
 
 
@@ -56,25 +60,27 @@ def tiling(grammar, profile, edge_mm: float, pitch_mm: float) -> int:
 def for_grid(grammar, profile, edges: list[float]) -> dict[float, float]:
     """The pitch of each arxel edge in a grid: one pitch for all, the shortest that
     ``choose`` gives any of them; an edge shorter than that is one piece."""
-    pitch = min((choose(grammar, profile, e) for e in edges), default=0.0)
+    alone = len(edges) == 1
+    pitch = min((choose(grammar, profile, e, alone) for e in edges), default=0.0)
     return {float(e): min(pitch, float(e)) for e in edges}
 
 
 _measured: dict[tuple, tuple] = {}
 
 
-def measure(grammar, profile, edge_mm: float) -> tuple[float, int]:
+def measure(grammar, profile, edge_mm: float, alone: bool = False) -> tuple[float, int]:
     """(pitch, configurations printing) for arxels of ``edge_mm``: the tallest pitch at which
     as many configurations print beside copies of themselves as at any pitch (see the
-    module's docstring), measured once per grammar, profile and edge."""
-    key = (grammar.fingerprint, profile, float(edge_mm))
+    module's docstring; ``alone``: the only edge in its grid), measured once per grammar,
+    profile and edge."""
+    key = (grammar.fingerprint, profile, float(edge_mm), alone)
     if key not in _measured:
         def compute() -> list:
-            tried = [(tiling(grammar, profile, edge_mm, h), h) for h in candidates(edge_mm, profile)]
+            tried = [(tiling(grammar, profile, edge_mm, h), h) for h in candidates(edge_mm, profile, alone)]
             best = max(n for n, _ in tried)
             return [next(h for n, h in tried if n == best), best]
 
-        inputs = f"{grammar.fingerprint}\0{profile.model_dump_json()}\0{float(edge_mm)!r}"
+        inputs = f"{grammar.fingerprint}\0{profile.model_dump_json()}\0{float(edge_mm)!r}" + ("\0alone" if alone else "")
         def valid(v) -> bool:
             return (isinstance(v, list) and len(v) == 2 and isinstance(v[0], float) and isinstance(v[1], int)
                     and not isinstance(v[1], bool))
@@ -84,9 +90,9 @@ def measure(grammar, profile, edge_mm: float) -> tuple[float, int]:
     return _measured[key]
 
 
-def choose(grammar, profile, edge_mm: float) -> float:
+def choose(grammar, profile, edge_mm: float, alone: bool = False) -> float:
     """The slab pitch for arxels of ``edge_mm`` (``measure``'s pitch)."""
-    return measure(grammar, profile, edge_mm)[0]
+    return measure(grammar, profile, edge_mm, alone)[0]
 
 
 def shapes_level(grammar, profile, resolution_mm: float, up_to: int) -> int:
@@ -102,7 +108,8 @@ def shapes_level(grammar, profile, resolution_mm: float, up_to: int) -> int:
 def implications(profile, grammar) -> dict:
     """What a profile's hot end implies for planning, with the reason for each figure: what
     may stand beside the tip, how far the cone and the head reach, the smallest arxel, and
-    the slab pitch and printable configurations of ``grammar`` at each edge R/2^k."""
+    the slab pitch and printable configurations of ``grammar`` at each edge R/2^k (in a grid
+    of several sizes, and ``alone`` in a grid of that size only)."""
     n, w = profile.nozzle, profile.wire.line_width_mm
     nozzle = Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM)
     tallest, smallest = profile.tallest_beside_tip_mm, profile.min_arxel_edge_mm
@@ -113,7 +120,9 @@ def implications(profile, grammar) -> dict:
     per_edge = {}
     for e in edges:
         pitch, printing = measure(grammar, profile, e)
+        alone = choose(grammar, profile, e, alone=True)
         per_edge[f"{e:g}"] = {"slab_mm": round(pitch, 6), "pieces": int(round(e / pitch)),
+                              "alone_slab_mm": round(alone, 6), "alone_pieces": int(round(e / alone)),
                               "configurations_printing": printing, "of": len(grammar.configurations)}
     return {
         "tallest_beside_tip_mm": round(tallest, 6),

@@ -23,6 +23,7 @@ stroke). The search is banded:
 
 from __future__ import annotations
 
+import math
 from array import array
 from dataclasses import dataclass
 
@@ -67,24 +68,25 @@ class Layout:
         without it every arxel is one piece."""
         leaves = grid.leaves
         top = int(leaves.level.max()) if len(leaves) else 0
-        pitch_level = {e: int(round(np.log2(grid.resolution_mm / p))) for e, p in (pitches or {}).items()}
-        unit_level = max([top, *pitch_level.values()])
-        shift = unit_level - leaves.level.astype(np.int64)
-        origin = grid.leaf_ijk() << shift[:, None]
-        width = np.ones(len(leaves), dtype=np.int64) << shift
-        base = origin >> unit_level
+        # Units per base edge: a whole number of them in every level's edge and every pitch
+        # (a pitch R/3 in a grid of one level makes it 3).
+        per_pitch = {e: int(round(grid.resolution_mm / p)) for e, p in (pitches or {}).items()}
+        units = math.lcm(1 << top, *per_pitch.values())
+        width = units >> leaves.level.astype(np.int64)
+        origin = grid.leaf_ijk() * width[:, None]
+        base = origin // units
         height = width.copy()
         sizes = grid.leaf_sizes()
-        for e, lv in pitch_level.items():
+        for e, n in per_pitch.items():
             mine = np.isclose(sizes, e)
-            height[mine] = np.minimum(width[mine], 1 << (unit_level - lv))
+            height[mine] = np.minimum(width[mine], units // n)
         slab = int(height.min()) if len(height) else 1
         first_slab = (origin[:, 2] + height - 1) // slab
         in_slab = tour_rank(origin, width, base)
         by_position = np.lexsort((in_slab, first_slab))
         order = np.empty(len(leaves), dtype=np.int64)
         order[by_position] = np.arange(len(leaves))
-        return cls(grid.resolution_mm / (1 << unit_level), origin, width, base, order, by_position, slab, height,
+        return cls(grid.resolution_mm / units, origin, width, base, order, by_position, slab, height,
                    first_slab, in_slab)
 
     def pieces(self) -> tuple[np.ndarray, np.ndarray]:
