@@ -279,6 +279,17 @@ def test_the_replay_starts_at_home_and_g28_rises_before_it_moves_over():
     assert rp.line.tolist() == [1, 2, 2, 3]
 
 
+def test_g28_clears_the_offsets_of_g92_as_marlin_does():
+    """Marlin's homing zeroes the position shift that G92 set (set_axis_is_at_home), so after
+    G28 the coordinates are the machine's again; before it they are shifted."""
+    text = "G1 X10 Y0 Z5 F600\nG92 X0 Z0\nG1 X5 Z1\nG28\nG1 X5 Y0 Z1\n"
+    for cut in range(text.count("\n") + 1):  # the same wherever the text is cut
+        parser = Parser(home=(0.0, 0.0, 250.0))
+        lines = text.splitlines(keepends=True)
+        points = np.vstack([parser.parse("".join(lines[:cut])).points[1:], parser.parse("".join(lines[cut:])).points[1:]])
+        assert points.tolist() == [[10, 0, 5], [15, 0, 6], [15, 0, 250], [0, 0, 250], [5, 0, 1]], cut
+
+
 def test_the_audit_does_not_depend_on_where_the_text_is_cut(box):
     """Fed at every cut of a seeded fault, and a planned file in blocks of a few lines, the
     streaming audit finds what the whole text gives: strokes that run on over a cut wait for

@@ -10,8 +10,9 @@ forward fills, so no Python code runs per line. Only G92 with an axis word split
 (its offsets depend on the position reached), one numpy pass per split.
 
 G28 homes: the nozzle rises straight up to the homed height, then moves over to the homed
-position (a delta's carriages all run up to their end stops), both as travel moves. A
-replay starts at the homed position too, so the first move of a file is timed from there.
+position (a delta's carriages all run up to their end stops), both as travel moves, and
+G92's offsets are cleared, as Marlin clears them. A replay starts at the homed position
+too, so the first move of a file is timed from there.
 """
 
 from __future__ import annotations
@@ -158,11 +159,13 @@ class Parser:
         move = (code == 0) | (code == 1)
         absolute = self._mode(code, 90, 91, self.absolute)
         e_absolute = self._mode(code, 1082, 1083, self.e_absolute)
-        # Positions, one numpy pass per run between G92s that set an axis.
+        # Positions, one numpy pass per run between G92s that set an axis and homings, which
+        # clear G92's offsets (Marlin's set_axis_is_at_home zeroes its position shift).
         g92 = code == 92
         g92_axes = g92 & ~(np.isnan(w["X"]) & np.isnan(w["Y"]) & np.isnan(w["Z"]))
+        homed = g28 & second
         pos = np.empty((len(code), 3))
-        cuts = np.concatenate([[0], np.flatnonzero(g92_axes) + 1, [len(code)]])
+        cuts = np.concatenate([[0], np.flatnonzero(g92_axes | homed) + 1, [len(code)]])
         at = self.pos.copy()
         for lo, hi in zip(cuts[:-1], cuts[1:]):
             if hi <= lo:
@@ -176,7 +179,9 @@ class Parser:
                 adds = np.where(given & ~absolute[s], w[ch][s], 0.0)
                 pos[s, a] = _restart_sum(sets, set_to, adds, at[a])
             at = pos[hi - 1].copy()
-            if g92_axes[hi - 1]:
+            if homed[hi - 1]:
+                self.offset[:] = 0.0
+            elif g92_axes[hi - 1]:
                 for a, ch in enumerate("XYZ"):
                     if not np.isnan(w[ch][hi - 1]):
                         self.offset[a] = at[a] - w[ch][hi - 1]
