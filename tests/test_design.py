@@ -837,3 +837,49 @@ def test_hit_pairs_agree_with_bruteforce_on_random_points(name):
     head = (dz > tool.L) & ((dxy < tool.r + tool.w + tool.L * tool.tan) | tool.under_head(dx, dy))
     want = set(zip(*map(np.ndarray.tolist, np.nonzero(cone | head))))
     assert len(want) > 1000 and {(int(a), int(b)) for a, b in got} == want
+
+
+def test_the_budget_swaps_the_heaviest_lighter_shape_in_seeded_order_and_stops_at_the_limit():
+    """``budget.fit`` alone, on stand-ins for the grid, the solver's fitter and the material:
+    each swap takes the heaviest shape lighter than the current one that the fitter allows
+    (the least change to the design), leaves are tried in the seed's order, and the swaps
+    stop as soon as the filament is at most the limit (found by mutation testing: the order,
+    the seed, the stop and the swap count were not pinned)."""
+    from types import SimpleNamespace
+
+    from arxeld.design.budget import fit
+
+    per_shape = np.array([[10.0], [4.0], [1.0], [7.0]])  # filament of shapes 0..3: ids do not follow weight
+    material = SimpleNamespace(filament=per_shape, edge_of=np.zeros(10, np.int64),
+                               of=lambda sr: (0.0, float(per_shape[sr, 0].sum())))
+    grid = SimpleNamespace(ranked=[[0, 3, 1, 2]], leaf_class=np.zeros(10, np.int64))
+
+    class Fitter:
+        def __init__(self, refuse=()):
+            self.sr, self.refuse = [0] * 10, set(refuse)
+
+        def try_swap(self, leaf, s):
+            if (leaf, s) in self.refuse:
+                return False
+            self.sr[leaf] = s
+            return True
+
+    def run(limit, seed=7, eligible=np.ones(10, bool), refuse=()):
+        fitter = Fitter(refuse)
+        total, swaps = fit(grid, fitter, material, limit, eligible, seed, CancelToken())
+        return total, swaps, fitter.sr
+
+    total, swaps, sr = run(91.0)  # 100 to at most 91: three swaps of 10 to 7
+    assert (total, swaps) == (91.0, 3) and sorted(sr) == [0] * 7 + [3] * 3
+    order = np.random.default_rng(7).permutation(10)
+    assert [leaf for leaf in range(10) if sr[leaf] == 3] == sorted(order[:3].tolist())
+    assert run(91.0)[2] == sr and run(91.0, seed=8)[2] != sr  # the same seed, the same design
+    assert run(100.0)[:2] == (100.0, 0)  # at the limit already: nothing to swap
+    # A swap the fitter refuses falls to the next lighter shape; ineligible leaves keep theirs.
+    first = int(order[0])
+    total, swaps, sr = run(91.0, refuse={(first, 3)})
+    assert sr[first] == 1 and total == 100.0 - 6 - 3 and swaps == 2
+    keep = np.ones(10, bool)
+    keep[:5] = False
+    total, swaps, sr = run(0.0, eligible=keep)  # as far as it goes: the lightest shape everywhere it may
+    assert sr == [0] * 5 + [2] * 5 and total == 50.0 + 5 * 1.0 and swaps == 15
