@@ -151,10 +151,10 @@ class Auditor:
             b = min(a + self.chunk, n)
             tips = sample_moves(s_start[a:b], s_end[a:b], first_move=first + a)
             mine = a + np.flatnonzero(s_ext[a:b])
-            new = sample_moves(s_start[mine], s_end[mine])
-            pts_all = np.concatenate([self.act_pts, new.points])
-            move_all = np.concatenate([self.act_move, first + mine[new.move]])
-            line_all = np.concatenate([self.act_line, s_line[mine][new.move]])
+            new = np.flatnonzero(s_ext[tips.move - first])  # a printing stroke's tips are the points it prints
+            pts_all = np.concatenate([self.act_pts, tips.points[new]])
+            move_all = np.concatenate([self.act_move, tips.move[new]])
+            line_all = np.concatenate([self.act_line, s_line[tips.move[new] - first]])
             span = np.vstack([tips.points[:, :2], s_start[a:b, :2]])  # the chunk's tips and its strokes' starts
             lo, hi = span.min(axis=0) - nozzle.head_reach, span.max(axis=0) + nozzle.head_reach
             x, y = pts_all[:, 0], pts_all[:, 1]
@@ -165,6 +165,9 @@ class Auditor:
             attached = np.where(prev_printed[tips.move - first], tips.move - 1, -1)
             ti, qi = hit_pairs(nozzle, tips, printed, attached=attached, later_only=True)
             if len(ti) and self.counts["collision"] < self.limit:
+                # Each stroke's first tip that hits, and the earliest printed point it hits.
+                by_tip = np.lexsort((qi, ti))
+                ti, qi = ti[by_tip], qi[by_tip]
                 one = np.unique(tips.move[ti], return_index=True)[1]
                 for i, j in zip(ti[one][:self.limit], qi[one][:self.limit]):
                     self._add("collision", int(s_line[tips.move[i] - first]),
@@ -175,9 +178,14 @@ class Auditor:
             starts = mine[~prev_printed[mine] & (s_start[mine, 2] > EPS_Z)]
             if len(starts):
                 supported = np.zeros(len(starts), bool)
-                if len(q):
-                    pairs = cKDTree(s_start[starts]).sparse_distance_matrix(
-                        cKDTree(q), nozzle.joint_radius - 1e-9, output_type="ndarray")
+                # Only the points in the starts' box, grown by ρ, can be that close.
+                near = np.flatnonzero(np.all((q >= s_start[starts].min(axis=0) - nozzle.joint_radius)
+                                             & (q <= s_start[starts].max(axis=0) + nozzle.joint_radius), axis=1))
+                if len(near):
+                    fast = {"balanced_tree": False, "compact_nodes": False}
+                    pairs = cKDTree(s_start[starts], **fast).sparse_distance_matrix(
+                        cKDTree(q[near], **fast), nozzle.joint_radius - 1e-9, output_type="ndarray")
+                    pairs["j"] = near[pairs["j"]]
                     earlier = printed.move[pairs["j"]] < first + starts[pairs["i"]]
                     supported[pairs["i"][earlier]] = True
                 for i in starts[~supported][:self.limit - self.counts["floating"]]:

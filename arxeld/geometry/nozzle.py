@@ -155,16 +155,18 @@ def _lowest_on_verticals(tips: Samples, nozzle: Nozzle) -> Samples:
     lowest tip is kept inside that ball and one outside. The result is exact, and the
     returned samples carry ``keep``, the indices of the kept tips in the original samples.
     """
-    vertical = np.hypot(*(tips.end - tips.start)[:, :2].T) < 1e-9
-    d = tips.points - tips.start
+    vertical = np.flatnonzero(np.hypot(*(tips.end - tips.start)[:, :2].T) < 1e-9)
+    if len(vertical) == 0:
+        return tips
+    d = tips.points[vertical] - tips.start[vertical]
     near = np.einsum("ij,ij->i", d, d) < nozzle.joint_radius ** 2
-    group = tips.move * 2 + near
-    order = np.lexsort((tips.points[:, 2], group))
+    group = tips.move[vertical] * 2 + near
+    order = np.lexsort((tips.points[vertical, 2], group))
     first = np.concatenate([[True], group[order][1:] != group[order][:-1]])
-    lowest = np.zeros(len(group), bool)
-    lowest[order[first]] = True
-    keep = np.flatnonzero(~vertical | lowest)
-    if len(keep) == len(group):
+    lowest = np.ones(len(tips.points), bool)  # every tip not on a vertical move, and the lowest of each group
+    lowest[vertical[order[~first]]] = False
+    keep = np.flatnonzero(lowest)
+    if len(keep) == len(tips.points):
         return tips
     out = Samples(tips.points[keep], tips.move[keep], tips.start[keep], tips.end[keep])
     out.keep = keep
@@ -188,7 +190,9 @@ def _in_boxes(tips: np.ndarray, points: np.ndarray, bounds: tuple[float, float, 
         half.append((span - 0.5) / 2)
         tips, points = np.hstack([tips, tip_time]), np.hstack([points, point_time])
     c, h = np.array(centre), np.array(half) * (1 + 1e-9) + 1e-12
-    fast = {"balanced_tree": False, "compact_nodes": False}  # midpoint splits: quicker to build, as quick to search
+    # Midpoint splits: quicker to build, as quick to search; leaves of 32 points: the search
+    # spends less time between nodes (measured on a planned G-code: a fifth quicker than 16).
+    fast = {"balanced_tree": False, "compact_nodes": False, "leafsize": 32}
     return cKDTree((tips + c) / h, **fast).sparse_distance_matrix(cKDTree(points / h, **fast), 1.0, p=np.inf,
                                                                   output_type="ndarray")
 
