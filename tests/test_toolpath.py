@@ -390,6 +390,46 @@ def test_audit_catches_a_fault_seeded_into_a_planned_gcode(box):
     assert rep.collisions and {c[1] for c in rep.collisions} <= {at + 1, at + 2}
 
 
+# Two posts and a bar, then one fault of each kind, each travel clear of everything but its own.
+EVERY_FAULT = HEAD + ("G0 X0 Y0 Z0\n"
+                      "G1 X0 Y0 Z10 E1 F300\n"                              # 6: post A, from the bed
+                      "G0 X0 Y0 Z12\nG0 X30 Y0 Z12\nG0 X30 Y0 Z0\n"
+                      "G1 X30 Y0 Z4 E2 F300\n"                              # 10: post B
+                      "G1 X36 Y0 Z4 E3 F300\n"                              # 11: a bar off its top
+                      "G0 X36 Y0 Z6\nG0 X33 Y-5 Z6\nG0 X33 Y-5 Z4.1\n"
+                      "G0 X33 Y5 Z4.1\n"                                    # 15: grazes the bar's strand
+                      "G0 X33 Y5 Z14\nG0 X1.8 Y-6 Z14\nG0 X1.8 Y-6 Z8.5\n"
+                      "G0 X1.8 Y6 Z8.5\n"                                   # 19: the cone strikes post A
+                      "G0 X1.8 Y6 Z14\nG0 X15 Y-15 Z14\nG0 X15 Y-15 Z2\n"
+                      "G0 X15 Y15 Z2\n"                                     # 23: the head strikes post A
+                      "G0 X15 Y15 Z14\nG0 X50 Y0 Z14\nG0 X50 Y0 Z5\n"
+                      "G1 X50 Y0 Z8 E4 F300\n"                              # 27: printing starts on nothing
+                      "G0 X50 Y0 Z10\n; floor 3.000\nG0 X80 Y40 Z10\n"
+                      "G0 X80 Y40 Z2.5\n")                                  # 31: below the floor
+
+
+def test_the_audit_agrees_with_brute_force_on_a_fault_of_every_kind():
+    """A strand grazed, a cone and a head strike, a floating start and a move below a floor,
+    each at its line: the brute-force checker (no k-d tree, every 0.1 mm) finds the same
+    collisions and unsupported starts, the audit the same findings in chunks of any size and
+    cut anywhere, and each collision names the line that printed what it hits."""
+    profile = load_profile(PROFILE)
+    want = [("collision", 15), ("collision", 19), ("collision", 23), ("floating", 27), ("floor", 31)]
+    rep = bf.check(bf.read_gcode(EVERY_FAULT), bf.Tool.of(profile), limit=10**6)
+    assert {c[1] for c in rep.collisions} == {15, 19, 23} and [u[1] for u in rep.unsupported] == [27], bf.describe(rep)
+    lines = EVERY_FAULT.splitlines(keepends=True)
+    for chunk in (1, 3, 2000):
+        for cut in (0, 12, 20, 26, len(lines)):
+            auditor = Auditor(profile, chunk=chunk)
+            auditor.feed("".join(lines[:cut]))
+            auditor.feed("".join(lines[cut:]))
+            _, findings = auditor.finish()
+            assert sorted((f.kind, f.line) for f in findings) == want, (chunk, cut, findings)
+            by_line = {f.line: f.detail for f in findings}
+            assert "printed by line 11" in by_line[15] and "printed by line 6" in by_line[19] \
+                and "printed by line 6" in by_line[23], by_line
+
+
 def test_audit_cli_exit_code_and_lines(tmp_path):
     (tmp_path / "clean.gcode").write_text(CLEAN)
     r = run_cli("audit", tmp_path / "clean.gcode", "--profile", PROFILE)

@@ -155,8 +155,9 @@ class Auditor:
             pts_all = np.concatenate([self.act_pts, tips.points[new]])
             move_all = np.concatenate([self.act_move, tips.move[new]])
             line_all = np.concatenate([self.act_line, s_line[tips.move[new] - first]])
-            span = np.vstack([tips.points[:, :2], s_start[a:b, :2]])  # the chunk's tips and its strokes' starts
-            lo, hi = span.min(axis=0) - nozzle.head_reach, span.max(axis=0) + nozzle.head_reach
+            # The chunk's tips lie on its strokes, between their ends.
+            lo = np.minimum(s_start[a:b, :2].min(axis=0), s_end[a:b, :2].min(axis=0)) - nozzle.head_reach
+            hi = np.maximum(s_start[a:b, :2].max(axis=0), s_end[a:b, :2].max(axis=0)) + nozzle.head_reach
             x, y = pts_all[:, 0], pts_all[:, 1]
             box = np.flatnonzero((x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]))
             q = pts_all[box]

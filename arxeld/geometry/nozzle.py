@@ -115,7 +115,6 @@ class Samples:
     move: np.ndarray  # (n,) int: index of the move the point belongs to
     start: np.ndarray  # (n, 3): that move's start
     end: np.ndarray  # (n, 3): that move's end
-    keep: np.ndarray | None = None  # indices into the samples these were taken from, if a subset
 
 
 def sample_moves(starts: np.ndarray, ends: np.ndarray, step: float = STEP_MM, first_move: int = 0) -> Samples:
@@ -146,18 +145,19 @@ def merge_collinear(points: np.ndarray, extruding: np.ndarray | None = None) -> 
     return np.concatenate([[0], np.flatnonzero(~same) + 1, [len(points) - 1]])
 
 
-def _lowest_on_verticals(tips: Samples, nozzle: Nozzle) -> Samples:
-    """Drop tips of vertical moves that cannot hit anything a lower tip of the move misses.
+def _lowest_on_verticals(tips: Samples, nozzle: Nozzle) -> np.ndarray:
+    """The tips worth searching: all but those of vertical moves that cannot hit anything a
+    lower tip of the move misses.
 
     On a vertical move every tip has the same xy, and the lower the tip the larger both the
     height of a point above it and the nozzle's width there: the lowest tip hits all that
     any tip hits. Exemptions differ only inside ρ of the start (the attached strand), so one
-    lowest tip is kept inside that ball and one outside. The result is exact, and the
-    returned samples carry ``keep``, the indices of the kept tips in the original samples.
+    lowest tip is kept inside that ball and one outside. The result is exact: the indices
+    of the kept tips, in order.
     """
     vertical = np.flatnonzero(np.hypot(*(tips.end - tips.start)[:, :2].T) < 1e-9)
     if len(vertical) == 0:
-        return tips
+        return np.arange(len(tips.points))
     d = tips.points[vertical] - tips.start[vertical]
     near = np.einsum("ij,ij->i", d, d) < nozzle.joint_radius ** 2
     group = tips.move[vertical] * 2 + near
@@ -165,12 +165,7 @@ def _lowest_on_verticals(tips: Samples, nozzle: Nozzle) -> Samples:
     first = np.concatenate([[True], group[order][1:] != group[order][:-1]])
     lowest = np.ones(len(tips.points), bool)  # every tip not on a vertical move, and the lowest of each group
     lowest[vertical[order[~first]]] = False
-    keep = np.flatnonzero(lowest)
-    if len(keep) == len(tips.points):
-        return tips
-    out = Samples(tips.points[keep], tips.move[keep], tips.start[keep], tips.end[keep])
-    out.keep = keep
-    return out
+    return np.flatnonzero(lowest)
 
 
 def _in_boxes(tips: np.ndarray, points: np.ndarray, bounds: tuple[float, float, float, float], z_lo: float,
@@ -217,8 +212,8 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
     empty = np.zeros(0, np.int64)
     if len(tips.points) == 0 or len(printed.points) == 0:
         return empty, empty
-    few = _lowest_on_verticals(tips, nozzle)
-    kept = few.keep if few.keep is not None else np.arange(len(few.points))
+    kept = _lowest_on_verticals(tips, nozzle)
+    few = tips.points[kept]
     q = printed.points
     # Moves are whole numbers, so "printed before the tip" is a fourth axis of the search
     # (``_in_boxes``): a tip never meets the points of its own move or of later ones.
@@ -244,7 +239,7 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
             q_run = np.arange(len(q))
         if len(q_run) == 0:
             continue
-        tz = few.points[run, 2]
+        tz = few[run, 2]
         qz = q[q_run, 2]
         # The cone (dz ≤ L), then the head (dz > L): only points above the lowest tip, and
         # tips below the highest point, by that much can meet; among those, each tip meets
@@ -255,9 +250,9 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
             if len(q_keep) == 0 or len(t_keep) == 0:
                 continue
             if not cone:
-                top = q[q_keep, 2].max() - few.points[t_keep, 2].min()
+                top = q[q_keep, 2].max() - few[t_keep, 2].min()
             times = (tips.move[kept[t_keep]], printed.move[q_keep]) if by_move else None
-            pairs = _in_boxes(few.points[t_keep], q[q_keep], nozzle.bounds(top if cone else None), lift, top, times)
+            pairs = _in_boxes(few[t_keep], q[q_keep], nozzle.bounds(top if cone else None), lift, top, times)
             ti, qi = kept[t_keep[pairs["i"]]], q_keep[pairs["j"]]
             p = tips.points[ti]
             dz = q[qi, 2] - p[:, 2]
