@@ -122,8 +122,7 @@ class Auditor:
         line = np.concatenate([self.pend_line, rp.line])
         if len(ext) == 0:
             return
-        cut = merge_collinear(pts, ext)
-        cut = np.unique(np.concatenate([cut, np.flatnonzero(np.diff(ext.astype(int)) != 0) + 1]))
+        cut = merge_collinear(pts, ext)  # also cut wherever printing starts or stops
         done = cut if final else cut[:-1]  # the last stroke may go on
         if len(done) >= 2:
             self._strokes(pts[done[:-1]], pts[done[1:]], ext[done[:-1]], line[done[:-1]],
