@@ -17,15 +17,16 @@ def run_cli(*args, cwd=None, timeout=120, env=None):
                           cwd=cwd, timeout=timeout, env=env)
 
 
-@pytest.fixture(autouse=bool(os.environ.get("MUTANT_UNDER_TEST")))
+@pytest.fixture(autouse=True)
 def forget_measurements():
     """Under mutmut, a mutant's tests run in a fork of a process that has run every test once:
     what plans keep in memory (slab pitches, relation tables) would answer from the unmutated
     code, and a mutant of the code computing them would survive unseen."""
-    from arxeld.design import slabs, solver
+    if os.environ.get("MUTANT_UNDER_TEST"):
+        from arxeld.design import slabs, solver
 
-    slabs._measured.clear()
-    solver.PairTables._kept.clear()
+        slabs._measured.clear()
+        solver.PairTables._kept.clear()
 
 
 @pytest.fixture
