@@ -5,7 +5,10 @@ Each size runs in a fresh process on one core (OPENBLAS/OMP threads 1). The mesh
 (R stays at the profile's 8 mm, above the smallest printable arxel) and printed on a profile
 with a build volume large enough for it. With G-code (the default) the toolpath stage writes and
 audits it; ``--ratio`` plans each size without G-code too and prints the time and peak-memory
-ratios (issue 16's goals: at most 2 and 1.5).
+ratios (issue 16's goals: at most 2 and 1.5). A stage's peak is the kernel's peak resident
+memory (VmHWM) while it runs, started again from the resident memory as each step begins
+(``/proc/self/clear_refs``, Linux), so that the stage holding the plan's peak is the one shown
+highest; "load" is the interpreter, the imports and the job before the first stage.
 Usage: python benchmarks/plan_scale.py [--sizes 1e4 1e5 1e6] [--no-gcode | --ratio]
 """
 
@@ -26,26 +29,32 @@ ROOT = Path(__file__).resolve().parents[1]
 MESH = ROOT / "examples" / "meshes" / "metacarpal3.stl"
 # Arxels per unit of scale³ for this mesh at R = 8 mm, measured once at scale 10 (about 30 k).
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 from pathlib import Path
 from arxeld.job import load_job, PlanLimits
 from arxeld.pluginmanager import make_plugin_manager
 from arxeld import pipeline
 job = load_job(sys.argv[1], limits=PlanLimits(max_cells=10**9, max_leaves=10**8))
 out = Path(sys.argv[2])
-marks = []
+def hwm_mb():
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) for l in f if l.startswith("VmHWM:")) / 1024
+def reset():  # the kernel's peak RSS (VmHWM) starts again from the current RSS
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+peak, step = {}, ["load"]
 def progress(stage, done, steps):
-    marks.append((stage, time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+    if stage != step[0]:
+        peak[step[0]] = round(hwm_mb(), 1)
+        reset()
+        step[0] = stage
 t0 = time.perf_counter()
 report = pipeline.run(job, make_plugin_manager(entry_points=False), out, progress=progress)
 total = time.perf_counter() - t0
-peak = {}
-for stage, _, rss in marks:
-    peak[stage] = max(peak.get(stage, 0), rss)
+peak[step[0]] = round(hwm_mb(), 1)
 print(json.dumps({"leaves": report["arxels"]["leaves"], "total_s": total,
                   "seconds": {k: v["seconds"] for k, v in report["stages"].items() if "seconds" in v},
-                  "peak_rss_mb_by_stage": {k: round(v / 1024, 1) for k, v in peak.items()},
-                  "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                  "peak_rss_mb_by_stage": peak, "peak_rss_mb": max(peak.values()),
                   "fidelity": report["solve"]["fidelity"], "audit": report.get("audit")}))
 """
 
@@ -86,9 +95,11 @@ def main() -> None:
                   f"fidelity {r['fidelity']:.3f}" + (f"  audit {r['audit']['collisions']}/{r['audit']['floating']}/"
                                                      f"{r['audit']['outside']}" if r["audit"] else ""), flush=True)
             print("    seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in r["seconds"].items()))
-            print("    peak MB after: " + ", ".join(f"{k} {v:.0f}" for k, v in r["peak_rss_mb_by_stage"].items()))
+            print("    peak MB during: " + ", ".join(f"{k} {v:.0f}" for k, v in r["peak_rss_mb_by_stage"].items()))
             if args.ratio:
                 bare = run(scale, work, gcode=False)
+                print("    without G-code, peak MB during: " + ", ".join(
+                    f"{k} {v:.0f}" for k, v in bare["peak_rss_mb_by_stage"].items()))
                 print(f"    without G-code {bare['total_s']:.1f} s, peak {bare['peak_rss_mb']:.0f} MB: with it "
                       f"{r['total_s'] / bare['total_s']:.2f}x the time, {r['peak_rss_mb'] / bare['peak_rss_mb']:.2f}x "
                       "the peak", flush=True)

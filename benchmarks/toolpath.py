@@ -1,7 +1,7 @@
 """G-code throughput of the toolpath stage, and the whole plan time of the ulna example.
 
 Throughput: the metacarpal scaled to about 80,000 arxels is planned up to solve once, then
-``build`` + ``gcode`` (moves and vectorised text) are timed alone, median of 3, and
+``Pieces.of`` + ``gcode`` (the path and its vectorised text) are timed alone, median of 3, and
 reported as MB/s and lines/s; the audit of that G-code is timed apart. Plan time: the
 bundled ``examples/ulna/job.yaml``, end to end, median of 3.
 Usage: python benchmarks/toolpath.py
@@ -17,7 +17,7 @@ from pathlib import Path
 import yaml
 
 from arxeld import pipeline
-from arxeld.design.toolpath import build, gcode
+from arxeld.design.toolpath import Pieces, gcode
 from arxeld.errors import CancelToken
 from arxeld.gcode.audit import audit
 from arxeld.job import load_job
@@ -51,7 +51,7 @@ def main() -> None:
         times, text = [], ""
         for _ in range(3):
             t0 = time.perf_counter()
-            text = gcode(build(grid, job.profile), grid, job.profile)
+            text = gcode(Pieces.of(grid, job.profile), grid, job.profile)
             times.append(time.perf_counter() - t0)
         t = statistics.median(times)
         lines = text.count("\n")

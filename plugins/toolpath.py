@@ -7,7 +7,7 @@ from arxeld import facts
 from arxeld.atomic import replacing
 from arxeld.design.budget import mass_g
 from arxeld.design.exports import write_arxels_obj, write_preview, write_toolpath_obj
-from arxeld.design.toolpath import build, gcode_chunks
+from arxeld.design.toolpath import Pieces, gcode_chunks
 from arxeld.errors import ArxelError
 from arxeld.gcode.audit import Auditor
 from arxeld.gcode.lines import too_long_in
@@ -22,14 +22,14 @@ def arxel_toolpath(job, grid, out_dir, cancel):
         grid.warnings.append("no arxel lies inside the mesh: nothing to print, no G-code written")
         return grid
     profile = job.profile
-    tp = build(grid, profile)
+    path = Pieces.of(grid, profile)  # the path a row per piece: its moves are filled a chunk at a time
     # The build volume was checked by the discretise stage, before the solve; the audit below
     # still replays every position against it. The text is written and audited chunk by
     # chunk, in print order; a plan that fails leaves no G-code behind (``replacing``).
     auditor = Auditor(profile, cancel=cancel)
     lines = 0
     with replacing(out_dir / facts.PRINT_GCODE) as tmp, open(tmp, "w", encoding="ascii") as f:
-        for text in gcode_chunks(tp, grid, profile):
+        for text in gcode_chunks(path, grid, profile):
             for number, length in too_long_in(text, profile.firmware.max_cmd_size):
                 raise ArxelError(job.path, "profile", f"G-code line {lines + number} takes {length} bytes numbered, "
                                  f"more than the firmware's {profile.firmware.max_cmd_size}",
@@ -47,6 +47,8 @@ def arxel_toolpath(job, grid, out_dir, cancel):
                              f"{len(findings)} problem(s), first: {first.kind}: {first.detail}",
                              "this is a planner bug: please report it with the job; nothing was written")
     out = job.job.output
+    if out.obj or out.preview:  # these draw the whole path: its moves, filled at once, only for them
+        tp = path.moves()
     if out.obj:
         write_toolpath_obj(tp, grid, out_dir / facts.TOOLPATH_OBJ)
         write_arxels_obj(tp, grid, out_dir / facts.ARXELS_OBJ)

@@ -25,10 +25,13 @@ from .solver import Layout
 from .wire import BOTTOM, FLAT, LeafStrokes, Templates
 
 TRAVEL = -1
+PIECES_PER_BATCH = 16_384  # pieces whose segments are looked at at once while the path is planned
 
 
 @dataclass
 class Toolpath:
+    """Moves in print order: the whole path (``build``), or a run of it (``Pieces.moves``)."""
+
     points: np.ndarray  # (m, 3) positions after each move (printer frame, mm)
     kind: np.ndarray  # (m,) KINDS index, or TRAVEL
     flow: np.ndarray  # (m,) factor on the kind's flow
@@ -42,96 +45,208 @@ class Toolpath:
     offset: np.ndarray  # (3,) grid frame to printer frame
 
 
+@dataclass
+class Pieces:
+    """The path in print order, one row per piece, not per move: a travel block before every
+    piece (up from the last exit, over, straight down onto the entry; the first only over and
+    down), then the piece's strokes, read from the leaves' placed strokes (``LeafStrokes``,
+    kept on the grid) when a run of moves is asked for (``moves``). So the G-code can be
+    made a run of moves at a time, and the stage holds the pieces, never the whole path's
+    moves (about 60 bytes a piece against 50 a move, five moves a piece)."""
+
+    strokes: LeafStrokes
+    offset: np.ndarray  # (3,) grid frame to printer frame
+    first_pt: np.ndarray  # (k,) index in strokes.points of each piece's entry (its exit: first_pt + seg_n)
+    seg_n: np.ndarray  # (k,) segments of each piece; its first segment is first_pt - pos
+    pos: np.ndarray  # (k,) print position of the piece's leaf (strokes.rows[pos] is the leaf)
+    local: np.ndarray  # (k,) int32: which piece of that leaf, counted from its bottom
+    rise: np.ndarray  # (k,) height the travel before the piece rises to (unused for piece 0)
+    arrive: np.ndarray  # (k,) height it moves over at, above the entry
+    long: np.ndarray  # (k,) bool: that travel is long enough to retract before it
+    out: np.ndarray  # (k + 1,) index of each piece's first move; out[-1] moves in all
+    lowest: np.ndarray  # (k + 1,) the lowest position of the moves from piece p on (inf after the last)
+
+    @classmethod
+    def of(cls, grid, profile) -> "Pieces":
+        """Plan the pieces in print order: slab by slab, in each slab the leaves in solved order,
+        and the height of every travel (``travel.heights``). Arrays over pieces, the leaves'
+        segments a batch of pieces at a time; no loop over leaves or moves."""
+        wire, clearance = profile.wire, profile.nozzle.clearance_mm
+        templates = Templates.of(grid, profile)
+        grid.strokes = st = LeafStrokes.of(grid, templates)
+        n = len(st.rows)
+        if n == 0:
+            none = np.zeros(0, np.int64)
+            return cls(st, np.zeros(3), none, none, none, none.astype(np.int32), np.zeros(0), np.zeros(0),
+                       np.zeros(0, bool), np.zeros(1, np.int64), np.full(1, np.inf))
+        sizes = grid.leaf_sizes()[:, None]
+        corners = grid.leaf_ijk() * sizes  # the offset follows the cubes, not the strokes
+        lo, hi = corners.min(axis=0), (corners + sizes).max(axis=0)
+        offset = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
+        # Pieces in print order, each a run of one leaf's segments: the runs are where the
+        # leaf or its piece number changes (pieces are non-decreasing along a leaf's strokes).
+        layout = Layout.of(grid, templates.pitches)
+        position = np.empty(n, dtype=np.int64)
+        position[st.rows] = np.arange(n)
+        leaf_p, local_p = layout.pieces()
+        pos_p = position[leaf_p]
+        sptr = st.sptr
+        run_lo = _runs(st.piece, sptr)
+        run_leaf = np.searchsorted(sptr, run_lo, "right") - 1
+        span = int(local_p.max()) + 2 if len(local_p) else 1
+        run_key = run_leaf * span + st.piece[run_lo]
+        at = np.searchsorted(run_key, pos_p * span + local_p)
+        keep = at < len(run_key)
+        keep[keep] = run_key[at[keep]] == (pos_p * span + local_p)[keep]
+        pos_p, local_p, at = pos_p[keep], local_p[keep].astype(np.int32), at[keep]
+        s_lo = run_lo[at]
+        seg_n = np.append(run_lo, len(st.kind))[at + 1] - s_lo
+        del run_lo, run_leaf, run_key, at
+        first_pt = s_lo + pos_p
+        entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
+        k = len(pos_p)
+        path = cls(st, offset, first_pt, seg_n, pos_p, local_p, np.zeros(k), np.zeros(k), np.zeros(k, bool),
+                   np.zeros(k + 1, np.int64), np.full(k + 1, np.inf))
+        # The highest and lowest stroke end of each piece, a batch of pieces at a time.
+        top, low = np.empty(k), np.empty(k)
+        for p0 in range(0, k, PIECES_PER_BATCH):
+            p1 = min(p0 + PIECES_PER_BATCH, k)
+            a, b, piece = path.segments(p0, p1)
+            starts = np.cumsum(seg_n[p0:p1]) - seg_n[p0:p1]
+            top[p0:p1] = np.maximum.reduceat(np.maximum(a[:, 2], b[:, 2]), starts)
+            low[p0:p1] = np.minimum.reduceat(b[:, 2], starts)
+        lift = np.maximum(0.0, np.concatenate([[0.0], np.maximum.accumulate(top)[:-1]])) + clearance
+        del top
+        rise, arrive = travel.heights(exit_, entry, lift, path.segments, clearance,
+                                      Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM))
+        hops = path.hops(0, k)
+        dist = np.abs(rise[1:] - exit_[:-1, 2]) + np.linalg.norm(
+            np.column_stack([entry[1:, :2], arrive[1:]]) - np.column_stack([exit_[:-1, :2], rise[1:]]), axis=1) \
+            + np.abs(arrive[1:] - entry[1:, 2])
+        path.long[1:] = (dist > wire.retract_min_travel_mm) & (wire.retract_mm > 0)
+        path.rise, path.arrive = rise, arrive
+        path.out[1:] = np.cumsum(hops + seg_n)
+        # The lowest move of each piece: its travel's heights, its entry, its strokes' ends.
+        own = np.minimum(np.minimum(arrive, entry[:, 2]), low)
+        own[1:] = np.minimum(own[1:], rise[1:])
+        path.lowest[:-1] = np.minimum.accumulate(own[::-1])[::-1]
+        return path
+
+    def __len__(self) -> int:
+        """Moves in the whole path."""
+        return int(self.out[-1])
+
+    def hops(self, p0: int, p1: int) -> np.ndarray:
+        """Travel moves before each of pieces p0 .. p1 - 1: three, two before the first (it
+        starts above the first entry)."""
+        hops = np.full(p1 - p0, 3)
+        if p0 == 0 and p1 > 0:
+            hops[0] = 2
+        return hops
+
+    def segments(self, p0: int, p1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The printed segments of pieces p0 .. p1 - 1 in print order: their starts, their ends
+        (printer frame) and the piece of each."""
+        a_pt, seg_p, _ = self._segment_index(p0, p1)
+        return self.strokes.points[a_pt] + self.offset, self.strokes.points[a_pt + 1] + self.offset, seg_p + p0
+
+    def _segment_index(self, p0: int, p1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(point index of each segment's start, its piece counted from p0, its place in that
+        piece) for the segments of pieces p0 .. p1 - 1."""
+        n = self.seg_n[p0:p1]
+        seg_p = np.repeat(np.arange(p1 - p0), n)
+        j = np.arange(len(seg_p)) - np.repeat(np.cumsum(n) - n, n)
+        return self.first_pt[p0:p1][seg_p] + j, seg_p, j
+
+    def moves(self, a: int = 0, b: int | None = None) -> Toolpath:
+        """Moves ``a`` to ``b - 1`` (by default all): the pieces whose blocks they fall in,
+        filled as arrays, cut to the run. Its ``start`` is where move ``a`` starts (the first
+        move of the path starts where it ends)."""
+        b = len(self) if b is None else b
+        p0 = max(int(np.searchsorted(self.out, a, "right")) - 1, 0)
+        p1 = int(np.searchsorted(self.out, b, "left"))
+        tp = self._fill(p0, p1)
+        lo, hi = a - int(self.out[p0]), b - int(self.out[p0])
+        if lo > 0:
+            start = tp.points[lo - 1].copy()
+        elif p0 > 0:  # the exit of the piece before
+            start = self.strokes.points[self.first_pt[p0 - 1] + self.seg_n[p0 - 1]] + self.offset
+        else:
+            start = tp.points[0].copy() if len(tp.points) else np.zeros(3)
+        return Toolpath(*(getattr(tp, name)[lo:hi] for name in _PER_MOVE), start, self.offset)
+
+    def lowest_after(self, b: int) -> float:
+        """The lowest position of moves ``b`` onward (inf past the end): the rest of the piece
+        that move ``b`` falls in, filled alone, then the pieces after it."""
+        p = int(np.searchsorted(self.out, b, "left"))
+        if p == 0 or self.out[p] == b:
+            return float(self.lowest[p])
+        z = self._fill(p - 1, p).points[b - int(self.out[p - 1]):, 2]
+        return float(min(z.min(), self.lowest[p]))
+
+    def _fill(self, p0: int, p1: int) -> Toolpath:
+        """Every move of pieces p0 .. p1 - 1 (``start`` is left at zero)."""
+        st, offset = self.strokes, self.offset
+        hops = self.hops(p0, p1)
+        out = self.out[p0:p1 + 1] - self.out[p0]
+        m = int(out[-1])
+        points = np.empty((m, 3))
+        kind = np.full(m, TRAVEL, dtype=np.int8)
+        flow, speed = np.zeros(m), np.ones(m)
+        retract, pre, post = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
+        leaf_at, piece_at = np.full(m, -1, dtype=np.int32), np.full(m, -1, dtype=np.int32)
+        # Travel: up from the last exit, over, straight down onto the entry.
+        entry = st.points[self.first_pt[p0:p1]] + offset
+        last = out[:-1] + hops - 1
+        points[last] = entry
+        points[last - 1] = np.column_stack([entry[:, :2], self.arrive[p0:p1]])
+        t3 = np.flatnonzero(hops == 3)
+        before = p0 + t3 - 1  # the piece whose exit each of these travels leaves
+        exit_ = st.points[self.first_pt[before] + self.seg_n[before]] + offset
+        points[out[t3]] = np.column_stack([exit_[:, :2], self.rise[p0 + t3]])
+        long = t3[self.long[p0 + t3]]
+        pre[out[long]] = True
+        post[out[long] + 2] = True
+        # Strokes: the j-th segment of a piece ends its block's (hops + j)-th move.
+        a_pt, seg_p, j = self._segment_index(p0, p1)
+        dst = out[:-1][seg_p] + hops[seg_p] + j
+        seg = a_pt - self.pos[p0:p1][seg_p]
+        del seg_p, j
+        end = st.points[a_pt + 1] + offset
+        points[dst] = end
+        on_bed = (np.abs(st.points[a_pt, 2] + offset[2]) < 1e-9) & (np.abs(end[:, 2]) < 1e-9) & (st.kind[seg] == FLAT)
+        del a_pt, end
+        kind[dst] = np.where(on_bed, BOTTOM, st.kind[seg])
+        flow[dst], speed[dst], retract[dst] = st.flow[seg], st.speed[seg], st.retract_after[seg]
+        leaf_at[out[:-1] + hops] = st.rows[self.pos[p0:p1]]
+        piece_at[out[:-1] + hops] = self.local[p0:p1]
+        return Toolpath(points, kind, flow, speed, retract, leaf_at, piece_at, pre, post, np.zeros(3), offset)
+
+
+_PER_MOVE = ("points", "kind", "flow", "speed", "retract_after", "leaf_at", "piece_at", "retract_before", "prime_after")
+
+
+def _runs(piece: np.ndarray, sptr: np.ndarray) -> np.ndarray:
+    """The first segment of each run of one leaf's segments in one piece."""
+    starts = np.union1d(np.flatnonzero(np.diff(piece) != 0) + 1, sptr[:-1])
+    return starts[starts < len(piece)]
+
+
 def build(grid, profile) -> Toolpath:
-    """The whole path in print order, from the leaves' placed strokes (``LeafStrokes``, kept
-    on the grid), piece by piece: slab by slab, and in each slab the leaves in solved order,
-    a travel block before every piece, then its strokes. Arrays in, arrays out; no loop over
-    leaves."""
-    wire, clearance = profile.wire, profile.nozzle.clearance_mm
-    templates = Templates.of(grid, profile)
-    grid.strokes = st = LeafStrokes.of(grid, templates)
-    n = len(st.rows)
-    if n == 0:
-        none = np.zeros(0, bool)
-        return Toolpath(np.zeros((0, 3)), np.zeros(0, np.int8), np.zeros(0), np.zeros(0), none,
-                        np.zeros(0, np.int32), np.zeros(0, np.int32), none, none, np.zeros(3), np.zeros(3))
-    sizes = grid.leaf_sizes()[:, None]
-    corners = grid.leaf_ijk() * sizes  # the offset follows the cubes, not the strokes
-    lo, hi = corners.min(axis=0), (corners + sizes).max(axis=0)
-    offset = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
-    pts = st.points + offset
-    sptr = st.sptr
-    nseg = np.diff(sptr)
-    # Pieces in print order, each a run of one leaf's segments (pieces are non-decreasing
-    # along a leaf's strokes, so a run is found by one sorted search).
-    layout = Layout.of(grid, templates.pitches)
-    position = np.empty(n, dtype=np.int64)
-    position[st.rows] = np.arange(n)
-    leaf_p, local_p = layout.pieces()
-    pos_p = position[leaf_p]
-    span = int(local_p.max()) + 2
-    seg_key = np.repeat(np.arange(n), nseg) * span + st.piece
-    want = pos_p * span + local_p
-    s_lo, s_hi = np.searchsorted(seg_key, want, "left"), np.searchsorted(seg_key, want, "right")
-    del seg_key, want  # the stage's peak memory is here, a few arrays per segment: each goes once used
-    keep = s_hi > s_lo
-    pos_p, local_p, s_lo, s_hi = pos_p[keep], local_p[keep], s_lo[keep], s_hi[keep]
-    p_n = s_hi - s_lo
-    first_pt, last_pt = s_lo + pos_p, s_hi + pos_p  # point indices of each piece's entry and exit
-    entry, exit_ = pts[first_pt], pts[last_pt]
-    k = len(pos_p)
-    hops = np.full(k, 3)
-    hops[0] = 2  # the first travel starts above the first entry
-    seg_p = np.repeat(np.arange(k), p_n)
-    seg = s_lo[seg_p] + (np.arange(len(seg_p)) - np.repeat(np.cumsum(p_n) - p_n, p_n))
-    a_pt = seg + pos_p[seg_p]
-    top = np.full(k, -np.inf)
-    np.maximum.at(top, seg_p, np.maximum(pts[a_pt, 2], pts[a_pt + 1, 2]))
-    lift = np.maximum(0.0, np.concatenate([[0.0], np.maximum.accumulate(top)[:-1]])) + clearance
-    rise, arrive = travel.heights(exit_, entry, lift, pts[a_pt], pts[a_pt + 1], seg_p, clearance,
-                                  Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM))
-    block = hops + p_n
-    out = np.concatenate([[0], np.cumsum(block)])
-    m = int(out[-1])
-    points = np.empty((m, 3))
-    kind = np.full(m, TRAVEL, dtype=np.int8)
-    flow, speed = np.zeros(m), np.ones(m)
-    retract, pre, post = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
-    leaf_at, piece_at = np.full(m, -1, dtype=np.int32), np.full(m, -1, dtype=np.int32)
-    # Travel: up from the last exit, over, straight down onto the entry.
-    last = out[:-1] + hops - 1
-    points[last] = entry
-    points[last - 1] = np.column_stack([entry[:, :2], arrive])
-    t3 = np.flatnonzero(hops == 3)
-    points[out[t3]] = np.column_stack([exit_[t3 - 1, :2], rise[t3]])
-    dist = np.abs(rise[t3] - exit_[t3 - 1, 2]) + np.linalg.norm(points[last[t3] - 1] - points[out[t3]], axis=1) \
-        + np.abs(arrive[t3] - entry[t3, 2])
-    long = t3[(dist > wire.retract_min_travel_mm) & (wire.retract_mm > 0)]
-    pre[out[long]] = True
-    post[out[long] + 2] = True
-    # Strokes: the j-th segment of piece p ends at point out[p] + hops[p] + j.
-    dst = out[:-1][seg_p] + hops[seg_p] + (np.arange(len(seg_p)) - np.repeat(np.cumsum(p_n) - p_n, p_n))
-    del seg_p
-    points[dst] = pts[a_pt + 1]
-    on_bed = (np.abs(pts[a_pt, 2]) < 1e-9) & (np.abs(pts[a_pt + 1, 2]) < 1e-9) & (st.kind[seg] == FLAT)
-    del a_pt
-    kind[dst] = np.where(on_bed, BOTTOM, st.kind[seg])
-    flow[dst], speed[dst], retract[dst] = st.flow[seg], st.speed[seg], st.retract_after[seg]
-    leaf_at[out[:-1] + hops] = st.rows[pos_p]
-    piece_at[out[:-1] + hops] = local_p
-    return Toolpath(points, kind, flow, speed, retract, leaf_at, piece_at, pre, post, points[0].copy(), offset)
+    """The whole path's moves at once (``Pieces.of`` filled), for tests, tools and the exports."""
+    return Pieces.of(grid, profile).moves()
 
 
-MOVES_PER_CHUNK = 50_000  # moves of G-code text formatted, written and audited at once
+MOVES_PER_CHUNK = 50_000  # moves filled, formatted, written and audited at once: what the stage holds of the path
 MOVES_PER_FLOOR = 2_000  # moves between two announced floors: the audit forgets what lies below each
 
 
-def gcode_chunks(tp: Toolpath, grid, profile, moves: int = MOVES_PER_CHUNK) -> Iterator[str]:
+def gcode_chunks(path: Pieces, grid, profile, moves: int = MOVES_PER_CHUNK) -> Iterator[str]:
     """The G-code text in print order, a chunk of ``moves`` moves at a time: the profile's
-    start block, the moves, the end block (heaters off). Each chunk of moves opens with
-    ``; floor Z``, the lowest position from there to the end, and so does every
-    ``MOVES_PER_FLOOR``-th move: the audit holds the file to them, and forgets the material
-    below (``arxeld.gcode.audit``)."""
+    start block, the moves, the end block (heaters off). Every ``MOVES_PER_FLOOR``-th move of
+    the file opens with ``; floor Z``, the lowest position from there to the end: the audit
+    holds the file to them, and forgets the material below (``arxeld.gcode.audit``). The text
+    does not depend on ``moves``, only how much of the path is held at once."""
     t = profile.temperatures
     fill = {"hotend_c": f"{t.hotend_c:g}", "bed_c": f"{t.bed_c:g}"}
     start = profile.gcode.start.format(**fill).strip()
@@ -142,30 +257,30 @@ def gcode_chunks(tp: Toolpath, grid, profile, moves: int = MOVES_PER_CHUNK) -> I
     w = profile.wire
     dwells = np.array([0.0, w.dwell_up_s, w.dwell_down_s, w.dwell_flat_s])
     r = w.retract_mm
-    # Everything per chunk, so that the stage holds only one chunk's numbers beside the
-    # path: the extrusion carries over, and the floors come from each chunk's lowest point.
-    z = tp.points[:, 2]
-    bounds = np.append(np.arange(0, len(z), moves), len(z))
-    lowest = np.minimum.reduceat(z, bounds[:-1]) if len(z) else np.zeros(0)  # of each chunk
-    later = np.concatenate([np.minimum.accumulate(lowest[::-1])[::-1][1:], [np.inf]])  # of the chunks after it
-    if len(z):  # the end block comes after every chunk: a profile's end may park low beside the part
-        later = np.minimum(later, replay(end, home=tuple(tp.points[-1])).points[:, 2].min())
+    total = len(path)
+    # The end block comes after every chunk: a profile's end may park low beside the part.
+    end_low = replay(end, home=tuple(path.moves(total - 1, total).points[-1])).points[:, 2].min() if total else np.inf
     index, level = grid.leaves.index, grid.leaves.level
     yield "\n".join(["; arxeld spatial-printing G-code", start, "G92 E0", ""])
-    e_before, here = 0.0, tp.start
-    for c, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-        pts = tp.points[a:b]
-        prev = np.vstack([here[None], pts[:-1]])
-        travel = tp.kind[a:b] == TRAVEL
-        k = np.where(travel, 0, tp.kind[a:b])
-        de = np.where(travel, 0.0, np.linalg.norm(pts - prev, axis=1) * per_mm * flows[k] * tp.flow[a:b])
+    e_before = 0.0
+    # Everything per chunk, so that the stage holds only one chunk's moves beside the pieces:
+    # the extrusion carries over, and the floors come from the chunk and the lowest after it.
+    for a in range(0, total, moves):
+        b = min(a + moves, total)
+        tp = path.moves(a, b)
+        pts = tp.points
+        prev = np.vstack([tp.start[None], pts[:-1]])
+        travel = tp.kind == TRAVEL
+        k = np.where(travel, 0, tp.kind)
+        de = np.where(travel, 0.0, np.linalg.norm(pts - prev, axis=1) * per_mm * flows[k] * tp.flow)
         e = np.cumsum(np.concatenate([[e_before], de]))[1:]
-        feed = np.rint(np.where(travel, profile.speeds_mm_s.travel, speeds[k] * tp.speed[a:b]) * 60).astype(np.int64)
+        feed = np.rint(np.where(travel, profile.speeds_mm_s.travel, speeds[k] * tp.speed) * 60).astype(np.int64)
         dwell_ms = np.rint(dwells[k] * ~travel * 1000).astype(int)
-        retract_after = tp.retract_after[a:b] & (r > 0)
-        special = (dwell_ms > 0) | retract_after | tp.retract_before[a:b] | tp.prime_after[a:b] | (tp.leaf_at[a:b] >= 0)
+        retract_after = tp.retract_after & (r > 0)
+        special = (dwell_ms > 0) | retract_after | tp.retract_before | tp.prime_after | (tp.leaf_at >= 0)
         # A floor also covers where its move starts (the previous move's end).
-        floor = np.minimum(np.minimum(np.minimum.accumulate(pts[::-1, 2])[::-1], prev[:, 2]), later[c])
+        later = min(path.lowest_after(b), end_low)
+        floor = np.minimum(np.minimum(np.minimum.accumulate(pts[::-1, 2])[::-1], prev[:, 2]), later)
         # The numbers are arrays; the text is one %-format per line. numpy's string functions
         # format element by element too, and measured slower by an order of magnitude.
         rows = zip(travel.tolist(), pts[:, 0].tolist(), pts[:, 1].tolist(), pts[:, 2].tolist(), e.tolist(),
@@ -173,28 +288,27 @@ def gcode_chunks(tp: Toolpath, grid, profile, moves: int = MOVES_PER_CHUNK) -> I
         out = [("G0 X%.3f Y%.3f Z%.3f F%d" % (x, y, zz, f)) if t else ("G1 X%.3f Y%.3f Z%.3f E%.5f F%d" % (x, y, zz, ee, f))
                for t, x, y, zz, ee, f in rows]
         for j in np.flatnonzero(special).tolist():  # the few lines with something before or after them
-            i = a + j
             before, after = [], []
-            if tp.leaf_at[i] >= 0:
-                before.append("; arxel %d level %d piece %d" % (index[tp.leaf_at[i]], level[tp.leaf_at[i]],
-                                                                 tp.piece_at[i]))
-            if tp.retract_before[i]:
+            if tp.leaf_at[j] >= 0:
+                before.append("; arxel %d level %d piece %d" % (index[tp.leaf_at[j]], level[tp.leaf_at[j]],
+                                                                 tp.piece_at[j]))
+            if tp.retract_before[j]:
                 before.append("G1 E%.5f F1800" % (e[j] - r))
             if dwell_ms[j] > 0:
                 after.append("G4 P%d" % dwell_ms[j])
             if retract_after[j]:
                 after += ["G1 E%.5f F1800" % (e[j] - r), "G1 E%.5f F1800" % e[j]]
-            if tp.prime_after[i]:
+            if tp.prime_after[j]:
                 after.append("G1 E%.5f F1800" % e[j])
             out[j] = "\n".join(before + [out[j]] + after)
         # Rounded down past the text's 3 decimals, so that no printed position is below it.
-        for j in range(0, b - a, MOVES_PER_FLOOR):
+        for j in range(-a % MOVES_PER_FLOOR, b - a, MOVES_PER_FLOOR):
             out[j] = "; floor %.3f\n" % (np.floor(floor[j] * 1000 - 1) / 1000) + out[j]
-        e_before, here = float(e[-1]), pts[-1]
+        e_before = float(e[-1])
         yield "\n".join(out) + "\n"
     yield end + "\n"
 
 
-def gcode(tp: Toolpath, grid, profile) -> str:
+def gcode(path: Pieces, grid, profile) -> str:
     """The whole G-code text at once (``gcode_chunks`` joined), for tests and tools."""
-    return "".join(gcode_chunks(tp, grid, profile))
+    return "".join(gcode_chunks(path, grid, profile))

@@ -17,20 +17,25 @@ stays linear in the length of the print.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from ..geometry.nozzle import Nozzle, Samples, hit_pairs, sample_moves
 
 CHUNK = 512  # travels checked at once
+Segments = Callable[[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
-def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, seg_a: np.ndarray, seg_b: np.ndarray,
-            seg_piece: np.ndarray, clearance: float, nozzle: Nozzle) -> tuple[np.ndarray, np.ndarray]:
+def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, segments: Segments, clearance: float,
+            nozzle: Nozzle) -> tuple[np.ndarray, np.ndarray]:
     """Per piece, the heights (rise, arrive) of its travel: the travel before piece ``p``
     rises from ``exit_[p - 1]`` to ``rise[p]``, moves to ``arrive[p]`` above ``entry[p]`` and
     comes down onto it. ``over[p]`` is the height that clears everything printed before it;
-    ``seg_a``, ``seg_b`` and ``seg_piece`` are the printed segments and their pieces, in print
-    order. Piece 0 has no travel before it (both heights are ``over[0]``)."""
+    ``segments(p0, p1)`` gives the printed segments of pieces p0 .. p1 - 1 (starts, ends and
+    the piece of each, in print order), asked for a chunk at a time, so that the whole
+    path's segments are never held at once. Piece 0 has no travel before it (both heights
+    are ``over[0]``)."""
     rise, arrive = over.copy(), over.copy()
     k = len(entry)
     if k < 2:
@@ -41,15 +46,14 @@ def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, seg_a: np.nd
     clear = np.ones(k - 1, bool)  # travel t goes before piece t + 1
     bottom = np.minimum(low_rise, low_arrive)
     future_low = np.minimum.accumulate(bottom[::-1])[::-1]
-    seg_of_piece = np.searchsorted(seg_piece, np.arange(k + 1))
     act_pts, act_time = np.zeros((0, 3)), np.zeros(0, np.int64)
     for a in range(0, k - 1, CHUNK):
         b = min(a + CHUNK, k - 1)
         # Pieces a to b - 1 join the active set (travel t meets the pieces up to t).
-        s0, s1 = seg_of_piece[a], seg_of_piece[b]
-        new = sample_moves(seg_a[s0:s1], seg_b[s0:s1])
+        seg_a, seg_b, seg_piece = segments(a, b)
+        new = sample_moves(seg_a, seg_b)
         act_pts = np.concatenate([act_pts, new.points])
-        act_time = np.concatenate([act_time, seg_piece[s0:s1][new.move]])
+        act_time = np.concatenate([act_time, seg_piece[new.move]])
         tips = sample_moves(starts[a:b], ends[a:b], first_move=a)
         lo = tips.points[:, :2].min(axis=0) - nozzle.head_reach
         hi = tips.points[:, :2].max(axis=0) + nozzle.head_reach
