@@ -43,11 +43,18 @@ def reset():  # the kernel's peak RSS (VmHWM) starts again from the current RSS
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")
 peak, step = {}, ["load"]
-def progress(stage, done, steps):
+def progress(stage, done=0, steps=0):
     if stage != step[0]:
         peak[step[0]] = round(hwm_mb(), 1)
         reset()
         step[0] = stage
+def marked(name, write):  # grid.json reports progress only after its first 100,000 arxels
+    def call(*args, **kwargs):
+        progress(name)
+        return write(*args, **kwargs)
+    return call
+pipeline.build_report = marked("report", pipeline.build_report)
+pipeline.write_grid_json = marked("grid.json", pipeline.write_grid_json)
 t0 = time.perf_counter()
 report = pipeline.run(job, make_plugin_manager(entry_points=False), out, progress=progress)
 total = time.perf_counter() - t0

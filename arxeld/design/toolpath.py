@@ -228,7 +228,7 @@ _PER_MOVE = ("points", "kind", "flow", "speed", "retract_after", "leaf_at", "pie
 
 def _runs(piece: np.ndarray, sptr: np.ndarray) -> np.ndarray:
     """The first segment of each run of one leaf's segments in one piece."""
-    starts = np.union1d(np.flatnonzero(np.diff(piece) != 0) + 1, sptr[:-1])
+    starts = np.union1d(np.flatnonzero(piece[1:] != piece[:-1]) + 1, sptr[:-1])
     return starts[starts < len(piece)]
 
 

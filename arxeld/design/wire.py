@@ -29,6 +29,7 @@ import numpy as np
 from .grammar import TOL, stroke_kinds
 
 BOTTOM, UP, DOWN, FLAT = range(4)  # indices into grammar.KINDS
+LEAVES_PER_FILL = 8_192  # leaves of one (shape, edge) placed at once by LeafStrokes.of
 
 
 @dataclass
@@ -182,8 +183,8 @@ class LeafStrokes:
 
     @classmethod
     def of(cls, grid, templates: Templates) -> "LeafStrokes":
-        """Place every leaf's template at the leaf, in print order: one vectorised fill per
-        (shape, edge) present, never a loop over leaves."""
+        """Place every leaf's template at the leaf, in print order: vectorised fills per
+        (shape, edge) present, ``LEAVES_PER_FILL`` leaves each, never a loop over leaves."""
         leaves = grid.leaves
         rows = np.argsort(leaves.fields["order"], kind="stable")
         sizes = grid.leaf_sizes()[rows]
@@ -201,9 +202,11 @@ class LeafStrokes:
                for name in ("kind", "flow", "speed", "retract_after", "piece")}
         sptr = pptr[:-1] - np.arange(n)
         for j, t in enumerate(made):
-            at = np.flatnonzero(key_of == j)
-            points[pptr[at][:, None] + np.arange(len(t.points))] = t.points[None] + corners[at][:, None]
-            idx = sptr[at][:, None] + np.arange(len(t.kind))
-            for name, arr in seg.items():
-                arr[idx] = getattr(t, name)[None]
+            every = np.flatnonzero(key_of == j)
+            for b in range(0, len(every), LEAVES_PER_FILL):  # so the fill's index arrays stay small beside the result
+                at = every[b:b + LEAVES_PER_FILL]
+                points[pptr[at][:, None] + np.arange(len(t.points))] = t.points[None] + corners[at][:, None]
+                idx = sptr[at][:, None] + np.arange(len(t.kind))
+                for name, arr in seg.items():
+                    arr[idx] = getattr(t, name)[None]
         return cls(rows, pptr, points, seg["kind"], seg["flow"], seg["speed"], seg["retract_after"], seg["piece"])
