@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""Issue 13's list of changes that no test used to notice: apply each, run the test meant to
-catch it, and restore. Prints killed/survived per mutant."""
+"""Issue 13's list of changes that no test used to notice (and issue 16's G-code that holds the
+whole path): apply each, run the test meant to catch it, and restore. Prints killed/survived
+per mutant."""
 import subprocess, sys
 from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,6 +33,9 @@ M = [
  ("no print head above the cone", "arxeld/geometry/nozzle.py",
   "                hit[hit] = nozzle._under_head(dxy[hit])", "                hit[hit] = np.hypot(dxy[hit, 0], dxy[hit, 1]) < nozzle.reach",
   "tests/test_toolpath.py::test_audit_catches_a_seeded_fault_with_its_line"),
+ ("G-code fills the whole path for every chunk", "arxeld/design/toolpath.py",
+  '        p1 = int(np.searchsorted(self.out, b, "left"))\n', '        p1 = len(self.pos)\n        p0 = 0\n',
+  "tests/test_toolpath_memory.py::test_the_gcodes_memory_follows_the_chunk_not_the_part"),
  ("pair tables ignore the later leaf striking the earlier", "arxeld/design/solver.py",
   "                                                                   (e_tips, e_tip_time, c, c_time, False)):",
   "                                                                   )[:1]:",
