@@ -52,7 +52,7 @@ class Pieces:
     down), then the piece's strokes, read from the leaves' placed strokes (``LeafStrokes``,
     kept on the grid) when a run of moves is asked for (``moves``). So the G-code can be
     made a run of moves at a time, and the stage holds the pieces, never the whole path's
-    moves (about 60 bytes a piece against 50 a move, five moves a piece)."""
+    moves (about 60 bytes a piece against 50 a move, some eight moves a piece)."""
 
     strokes: LeafStrokes
     offset: np.ndarray  # (3,) grid frame to printer frame
@@ -111,7 +111,7 @@ class Pieces:
         top, low = np.empty(k), np.empty(k)
         for p0 in range(0, k, PIECES_PER_BATCH):
             p1 = min(p0 + PIECES_PER_BATCH, k)
-            a, b, piece = path.segments(p0, p1)
+            a, b, _ = path.segments(p0, p1)
             starts = np.cumsum(seg_n[p0:p1]) - seg_n[p0:p1]
             top[p0:p1] = np.maximum.reduceat(np.maximum(a[:, 2], b[:, 2]), starts)
             low[p0:p1] = np.minimum.reduceat(b[:, 2], starts)
