@@ -101,8 +101,8 @@ class Pieces:
         pos_p, local_p, at = pos_p[keep], local_p[keep].astype(np.int32), at[keep]
         s_lo = run_lo[at]
         seg_n = np.append(run_lo, len(st.kind))[at + 1] - s_lo
-        del run_lo, run_leaf, run_key, at
         first_pt = s_lo + pos_p
+        del run_lo, run_leaf, run_key, at, s_lo, keep, position, leaf_p
         entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
         k = len(pos_p)
         path = cls(st, offset, first_pt, seg_n, pos_p, local_p, np.zeros(k), np.zeros(k), np.zeros(k, bool),

@@ -41,12 +41,10 @@ def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, segments: Se
     k = len(entry)
     if k < 2:
         return rise, arrive
-    low_rise, low_arrive = exit_[:-1, 2] + clearance, entry[1:, 2] + clearance
-    starts = np.column_stack([exit_[:-1, :2], low_rise])
-    ends = np.column_stack([entry[1:, :2], low_arrive])
     clear = np.ones(k - 1, bool)  # travel t goes before piece t + 1
-    bottom = np.minimum(low_rise, low_arrive)
-    future_low = np.minimum.accumulate(bottom[::-1])[::-1]
+    # The lowest either end of each travel and of every travel after it; the rest a chunk at a time.
+    future_low = np.minimum(exit_[:-1, 2] + clearance, entry[1:, 2] + clearance)
+    future_low = np.minimum.accumulate(future_low[::-1])[::-1]
     active = _Active(2 * nozzle.head_reach)
     for c, a in enumerate(range(0, k - 1, CHUNK)):
         b = min(a + CHUNK, k - 1)
@@ -57,15 +55,16 @@ def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, segments: Se
         floor = future_low[a] - nozzle.strand - 1e-6  # lower, a strand touches no tip from travel a on
         if c % SWEEP == 0:
             active.drop_below(floor)
-        tips = sample_moves(starts[a:b], ends[a:b], first_move=a)
+        tips = sample_moves(np.column_stack([exit_[a:b, :2], exit_[a:b, 2] + clearance]),
+                            np.column_stack([entry[a + 1:b + 1, :2], entry[a + 1:b + 1, 2] + clearance]), first_move=a)
         lo = tips.points[:, :2].min(axis=0) - nozzle.head_reach
         hi = tips.points[:, :2].max(axis=0) + nozzle.head_reach
         q, q_time = active.within(lo, hi, floor)
         printed = Samples(q, q_time, q, q)  # hit_pairs reads a printed sample's point and time only
         ti, _ = hit_pairs(nozzle, tips, printed, later_only=True, order=(tips.move + 1, q_time))
         clear[np.unique(tips.move[ti])] = False
-    rise[1:] = np.where(clear, low_rise, over[1:])
-    arrive[1:] = np.where(clear, low_arrive, over[1:])
+    rise[1:][clear] = exit_[:-1, 2][clear] + clearance
+    arrive[1:][clear] = entry[1:, 2][clear] + clearance
     return rise, arrive
 
 
