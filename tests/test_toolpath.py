@@ -83,7 +83,7 @@ def test_leaf_strokes_hold_each_leafs_commanded_strokes_in_print_order(box):
         want = commanded(split_at_slabs(shape, pitch) if templates.pieces(sizes[leaf]) > 1 else shape, wire)
         assert np.allclose(st.points[st.pptr[i]:st.pptr[i + 1]], want.points + corners[leaf])
         assert np.array_equal(st.kind[st.sptr[i]:st.sptr[i + 1]], want.kind)
-        assert np.array_equal(st.flow[st.sptr[i]:st.sptr[i + 1]], want.flow)
+        assert np.array_equal(st.whole("flow")[st.sptr[i]:st.sptr[i + 1]], want.flow)
     npz = np.load(box["dir"] / "out" / "grid.npz")
     assert np.array_equal(npz["stroke_pptr"], st.pptr) and np.array_equal(npz["stroke_points"], st.points)
     assert np.array_equal(npz["stroke_rows"], st.rows) and np.array_equal(npz["stroke_kind"], st.kind)

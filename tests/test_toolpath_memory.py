@@ -103,8 +103,7 @@ def test_the_pieces_hold_nothing_per_move(parts):
     finally:
         tracemalloc.stop()
     st = path.strokes
-    strokes = sum(a.nbytes for a in (st.rows, st.pptr, st.points, st.kind, st.flow, st.speed, st.retract_after,
-                                     st.piece))
+    strokes = sum(a.nbytes for a in (st.rows, st.pptr, st.points, st.kind, st.key, st._first, *st._joined.values()))
     rows = sum(getattr(path, n).nbytes for n in ("first_pt", "seg_n", "pos", "local", "rise", "arrive", "long",
                                                  "out", "lowest"))
     assert strokes + rows < held < strokes + rows + 50_000

@@ -83,18 +83,16 @@ class Pieces:
         corners = grid.leaf_ijk() * sizes  # the offset follows the cubes, not the strokes
         lo, hi = corners.min(axis=0), (corners + sizes).max(axis=0)
         offset = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
-        # Pieces in print order, each a run of one leaf's segments: the runs are where the
-        # leaf or its piece number changes (pieces are non-decreasing along a leaf's strokes).
+        # Pieces in print order, each a run of one leaf's segments in one piece (pieces are
+        # non-decreasing along a leaf's strokes).
         layout = Layout.of(grid, templates.pitches)
         position = np.empty(n, dtype=np.int64)
         position[st.rows] = np.arange(n)
         leaf_p, local_p = layout.pieces()
         pos_p = position[leaf_p]
-        sptr = st.sptr
-        run_lo = _runs(st.piece, sptr)
-        run_leaf = np.searchsorted(sptr, run_lo, "right") - 1
+        run_lo, run_leaf, run_piece = st.runs()
         span = int(local_p.max()) + 2 if len(local_p) else 1
-        run_key = run_leaf * span + st.piece[run_lo]
+        run_key = run_leaf * span + run_piece
         at = np.searchsorted(run_key, pos_p * span + local_p)
         keep = at < len(run_key)
         keep[keep] = run_key[at[keep]] == (pos_p * span + local_p)[keep]
@@ -102,7 +100,7 @@ class Pieces:
         s_lo = run_lo[at]
         seg_n = np.append(run_lo, len(st.kind))[at + 1] - s_lo
         first_pt = s_lo + pos_p
-        del run_lo, run_leaf, run_key, at, s_lo, keep, position, leaf_p
+        del run_lo, run_leaf, run_piece, run_key, at, s_lo, keep, position, leaf_p
         entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
         k = len(pos_p)
         path = cls(st, offset, first_pt, seg_n, pos_p, local_p, np.zeros(k), np.zeros(k), np.zeros(k, bool),
@@ -210,26 +208,21 @@ class Pieces:
         # Strokes: the j-th segment of a piece ends its block's (hops + j)-th move.
         a_pt, seg_p, j = self._segment_index(p0, p1)
         dst = out[:-1][seg_p] + hops[seg_p] + j
-        seg = a_pt - self.pos[p0:p1][seg_p]
+        pos = self.pos[p0:p1][seg_p]
+        seg = a_pt - pos
         del seg_p, j
         end = st.points[a_pt + 1] + offset
         points[dst] = end
         on_bed = (np.abs(st.points[a_pt, 2] + offset[2]) < 1e-9) & (np.abs(end[:, 2]) < 1e-9) & (st.kind[seg] == FLAT)
         del a_pt, end
         kind[dst] = np.where(on_bed, BOTTOM, st.kind[seg])
-        flow[dst], speed[dst], retract[dst] = st.flow[seg], st.speed[seg], st.retract_after[seg]
+        flow[dst], speed[dst], retract[dst] = (st.at(name, seg, pos) for name in ("flow", "speed", "retract_after"))
         leaf_at[out[:-1] + hops] = st.rows[self.pos[p0:p1]]
         piece_at[out[:-1] + hops] = self.local[p0:p1]
         return Toolpath(points, kind, flow, speed, retract, leaf_at, piece_at, pre, post, np.zeros(3), offset)
 
 
 _PER_MOVE = ("points", "kind", "flow", "speed", "retract_after", "leaf_at", "piece_at", "retract_before", "prime_after")
-
-
-def _runs(piece: np.ndarray, sptr: np.ndarray) -> np.ndarray:
-    """The first segment of each run of one leaf's segments in one piece."""
-    starts = np.union1d(np.flatnonzero(piece[1:] != piece[:-1]) + 1, sptr[:-1])
-    return starts[starts < len(piece)]
 
 
 def build(grid, profile) -> Toolpath:

@@ -158,28 +158,67 @@ class Templates:
         return self._made[key]
 
 
+PER_SEGMENT = ("flow", "speed", "retract_after", "piece")  # what a segment takes from its template alone
+
+
 @dataclass
 class LeafStrokes:
     """Every leaf's commanded strokes, placed, in one segment array with offsets.
 
     Leaf ``rows[i]`` (the i-th in print order) owns points ``points[pptr[i]:pptr[i + 1]]``
-    (grid frame, mm) and segments ``kind[sptr[i]:sptr[i + 1]]`` (likewise flow, speed,
-    retract_after), with ``sptr[i] = pptr[i] - i``: variable length per leaf, no Python
-    object per leaf. Written to grid.npz when G-code is made.
+    (grid frame, mm) and segments ``kind[sptr[i]:sptr[i + 1]]``, with ``sptr[i] = pptr[i] - i``:
+    variable length per leaf, no Python object per leaf. Written to grid.npz when G-code is
+    made. A segment's flow, speed, retract_after and piece are its template's, so they are
+    kept once per template (``templates[key[i]]`` is leaf i's) and read for the segments asked
+    for (``at``): whole arrays of them would be some 25 bytes a segment more, kept for the
+    plan's whole life.
     """
 
     rows: np.ndarray  # (n,) leaf row at each print position
     pptr: np.ndarray  # (n + 1,) int64
     points: np.ndarray  # (P, 3)
     kind: np.ndarray  # (P - n,) int8
-    flow: np.ndarray
-    speed: np.ndarray
-    retract_after: np.ndarray
-    piece: np.ndarray  # (P - n,) int64: the slab piece (from the leaf's bottom) each segment is printed in
+    key: np.ndarray  # (n,) which of ``templates`` each print position's leaf places
+    templates: list[Template]
+
+    def __post_init__(self) -> None:
+        """Every template's per-segment arrays joined once, and where each template's start."""
+        self._first = np.concatenate([[0], np.cumsum([len(t.kind) for t in self.templates], dtype=np.int64)])
+        self._joined = {name: np.concatenate([getattr(t, name) for t in self.templates]) if self.templates
+                        else np.zeros(0) for name in PER_SEGMENT}
 
     @property
     def sptr(self) -> np.ndarray:
         return self.pptr - np.arange(len(self.pptr))
+
+    def at(self, name: str, seg: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """``name`` (one of ``PER_SEGMENT``) of segments ``seg``, which belong to the leaves at
+        print positions ``pos``, from their templates."""
+        return self._joined[name][self._first[self.key[pos]] + seg - (self.pptr[pos] - pos)]
+
+    def whole(self, name: str) -> np.ndarray:
+        """``name`` for every segment at once, for tests and tools."""
+        pos = np.repeat(np.arange(len(self.rows)), np.diff(self.sptr))
+        return self.at(name, np.arange(len(self.kind)), pos)
+
+    def runs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each run of one leaf's segments in one piece, in segment order: its first segment,
+        the print position of its leaf and its piece. From each template's runs, placed."""
+        sptr = self.sptr
+        lo, pos, piece = [], [], []
+        for j, t in enumerate(self.templates):
+            if len(t.piece) == 0:
+                continue
+            start = np.flatnonzero(np.concatenate([[True], t.piece[1:] != t.piece[:-1]]))
+            at = np.flatnonzero(self.key == j)
+            lo.append((sptr[at][:, None] + start).ravel())
+            pos.append(np.repeat(at, len(start)))
+            piece.append(np.tile(t.piece[start], len(at)))
+        if not lo:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        lo, pos, piece = np.concatenate(lo), np.concatenate(pos), np.concatenate(piece)
+        order = np.argsort(lo, kind="stable")
+        return lo[order], pos[order], piece[order]
 
     @classmethod
     def of(cls, grid, templates: Templates) -> "LeafStrokes":
@@ -198,15 +237,12 @@ class LeafStrokes:
         pptr = np.concatenate([[0], np.cumsum(counts)])
         n, total = len(rows), int(pptr[-1])
         points = np.empty((total, 3))
-        seg = {name: np.empty(total - n, dtype=getattr(made[0], name).dtype if made else np.float64)
-               for name in ("kind", "flow", "speed", "retract_after", "piece")}
+        kind = np.empty(total - n, dtype=np.int8)
         sptr = pptr[:-1] - np.arange(n)
         for j, t in enumerate(made):
             every = np.flatnonzero(key_of == j)
             for b in range(0, len(every), LEAVES_PER_FILL):  # so the fill's index arrays stay small beside the result
                 at = every[b:b + LEAVES_PER_FILL]
                 points[pptr[at][:, None] + np.arange(len(t.points))] = t.points[None] + corners[at][:, None]
-                idx = sptr[at][:, None] + np.arange(len(t.kind))
-                for name, arr in seg.items():
-                    arr[idx] = getattr(t, name)[None]
-        return cls(rows, pptr, points, seg["kind"], seg["flow"], seg["speed"], seg["retract_after"], seg["piece"])
+                kind[sptr[at][:, None] + np.arange(len(t.kind))] = t.kind[None]
+        return cls(rows, pptr, points, kind, key_of, made)
