@@ -62,7 +62,7 @@ def test_gcode_does_not_depend_on_the_chunk(parts):
     for moves in (1, 333, MOVES_PER_FLOOR, 4 * MOVES_PER_FLOOR + 1, len(path)):
         assert "".join(gcode_chunks(path, grid, profile, moves)) == text, moves
     z = build(grid, profile).points[:, 2]
-    for b in (0, 1, 2, 3, 100, 2 * MOVES_PER_FLOOR, len(path) - 1, len(path)):
+    for b in (0, 1, 2, 3, 100, MOVES_PER_FLOOR, len(path) // 2, len(path) - 1, len(path)):
         assert path.lowest_after(b) == (z[b:].min() if b < len(z) else np.inf), b
 
 
