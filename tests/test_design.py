@@ -883,3 +883,19 @@ def test_the_budget_swaps_the_heaviest_lighter_shape_in_seeded_order_and_stops_a
     keep[:5] = False
     total, swaps, sr = run(0.0, eligible=keep)  # as far as it goes: the lightest shape everywhere it may
     assert sr == [0] * 5 + [2] * 5 and total == 50.0 + 5 * 1.0 and swaps == 15
+    # The cancel token is checked before the first leaf and every 4096 leaves after: a set one
+    # stops the fit before any swap, and a pass over 8193 leaves checks it three times.
+    cancel = CancelToken()
+    cancel.set("stopped")
+    fitter = Fitter()
+    with pytest.raises(ArxelError, match="stopped"):
+        fit(grid, fitter, material, 0.0, np.ones(10, bool), 7, cancel)
+    assert fitter.sr == [0] * 10
+    checks = []
+    many = SimpleNamespace(ranked=[[0, 1]], leaf_class=np.zeros(8193, np.int64))
+    big = SimpleNamespace(filament=per_shape, edge_of=np.zeros(8193, np.int64),
+                          of=lambda sr: (0.0, float(per_shape[sr, 0].sum())))
+    fitter = Fitter()
+    fitter.sr = [0] * 8193
+    fit(many, fitter, big, 4.0 * 8193, np.ones(8193, bool), 7, SimpleNamespace(check=lambda: checks.append(1)))
+    assert len(checks) == 3 and fitter.sr == [1] * 8193
