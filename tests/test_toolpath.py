@@ -328,7 +328,7 @@ def test_audit_file_reads_in_blocks_and_names_the_byte_that_is_not_ascii(box, tm
     f.write_bytes(box["gcode"].encode()[:2500] + b"\xe9" + box["gcode"].encode()[2500:])
     with pytest.raises(UnicodeDecodeError) as err:
         audit_file(f, box["profile"])
-    assert err.value.start == 2500
+    assert (err.value.encoding, err.value.start, err.value.end) == ("ascii", 2500, 2501)  # in the file, not the block
 
 
 def test_the_audit_holds_a_file_to_its_floors_and_forgets_what_lies_below_them():
@@ -365,6 +365,21 @@ def test_audit_passes_a_clean_snippet():
     assert rp.printed_mm == pytest.approx(20.0) and rp.extruded_mm == pytest.approx(2.0)
     rep = bf.check_gcode(CLEAN, profile)
     assert not rep.collisions and not rep.unsupported
+
+
+def test_the_audit_lists_at_most_limit_findings_of_a_kind_and_counts_as_many():
+    """Four posts that start in mid-air, far apart: all four by default, the first ``limit``
+    otherwise, and the count says as many."""
+    spots = ((60, 0), (0, 60), (-60, 0), (0, -60))
+    text = HEAD + "".join(f"G0 X{x} Y{y} Z30\nG0 X{x} Y{y} Z5\nG1 X{x} Y{y} Z10 E{i + 1} F300\n"
+                          for i, (x, y) in enumerate(spots))
+    profile = load_profile(PROFILE)
+    assert [(f.kind, f.line) for f in audit(text, profile)[1]] == [("floating", n) for n in (7, 10, 13, 16)]
+    for limit in (1, 2, 3):
+        auditor = Auditor(profile, limit=limit)
+        auditor.feed(text)
+        _, findings = auditor.finish()
+        assert [f.line for f in findings] == [7, 10, 13, 16][:limit] and auditor.counts["floating"] == limit
 
 
 @pytest.mark.parametrize("kind", sorted(SEEDED))
