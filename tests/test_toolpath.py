@@ -320,10 +320,28 @@ def test_the_audit_does_not_depend_on_where_the_text_is_cut(box):
 
 def test_audit_file_reads_in_blocks_and_names_the_byte_that_is_not_ascii(box, tmp_path, monkeypatch):
     monkeypatch.setattr(audit_module, "READ_BYTES", 1000)  # many blocks, cut mid-line
+    reads = []
+
+    class Recorded:
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def read(self, size=-1):
+            reads.append(size)
+            return self.f.read(size)
+
+    monkeypatch.setattr(audit_module, "open", lambda *a, **k: Recorded(open(*a, **k)), raising=False)
     f = tmp_path / "print.gcode"
     f.write_text(box["gcode"])
     totals, findings = audit_file(f, box["profile"])
     assert findings == [] and totals.lines == box["gcode"].count("\n")
+    assert set(reads) == {1000} and len(reads) > len(box["gcode"]) // 1000  # never the whole file at once
     assert totals.printed_mm == pytest.approx(audit(box["gcode"], box["profile"])[0].printed_mm, rel=1e-12)
     f.write_bytes(box["gcode"].encode()[:2500] + b"\xe9" + box["gcode"].encode()[2500:])
     with pytest.raises(UnicodeDecodeError) as err:
