@@ -385,6 +385,31 @@ def test_audit_passes_a_clean_snippet():
     assert not rep.collisions and not rep.unsupported
 
 
+def test_the_audit_adds_up_every_total_over_the_text_fed_in_parts(box):
+    """Fed a planned file in five parts, the audit's totals are the whole text's, every one."""
+    text, profile = box["gcode"], box["profile"]
+    whole, _ = audit(text, profile)
+    lines = text.splitlines(keepends=True)
+    auditor = Auditor(profile)
+    for part in np.array_split(np.arange(len(lines)), 5):
+        auditor.feed("".join(lines[i] for i in part))
+    parts, findings = auditor.finish()
+    assert findings == [] and whole.retracts > 0 and whole.dwell_s > 0 and whole.travel_mm > 0
+    for name in ("extruded_mm", "travel_mm", "printed_mm", "dwell_s", "print_s"):
+        assert getattr(parts, name) == pytest.approx(getattr(whole, name), rel=1e-9), name
+    assert (parts.retracts, parts.moves, parts.lines) == (whole.retracts, whole.moves, whole.lines)
+
+
+def test_the_build_volume_ends_at_its_radius_its_height_and_the_bed():
+    """Travels to the edge of the build volume are inside it; half a millimetre past the
+    radius, above the top or below the bed, outside."""
+    profile = load_profile(PROFILE)
+    r, h = profile.machine.build_radius_mm, profile.machine.build_height_mm
+    text = HEAD + (f"G0 X{r} Y0 Z10\nG0 X{r + 0.5} Y0 Z10\nG0 X0 Y0 Z{h}\nG0 X0 Y0 Z{h + 0.5}\n"
+                   f"G0 X0 Y0 Z0\nG0 X0 Y0 Z-0.5\nG0 X0 Y{-r} Z5\n")
+    assert [(f.kind, f.line) for f in audit(text, profile)[1]] == [("outside", 6), ("outside", 8), ("outside", 10)]
+
+
 def test_the_audit_lists_at_most_limit_findings_of_a_kind_and_counts_as_many():
     """Four posts that start in mid-air, far apart: all four by default, the first ``limit``
     otherwise, and the count says as many."""
