@@ -398,6 +398,8 @@ def test_the_audit_adds_up_every_total_over_the_text_fed_in_parts(box):
     for name in ("extruded_mm", "travel_mm", "printed_mm", "dwell_s", "print_s"):
         assert getattr(parts, name) == pytest.approx(getattr(whole, name), rel=1e-9), name
     assert (parts.retracts, parts.moves, parts.lines) == (whole.retracts, whole.moves, whole.lines)
+    rp = Parser.for_profile(profile).parse(text)  # the whole text replayed at once, outside the audit
+    assert parts.moves == len(rp.line) > 0 and parts.print_s == pytest.approx(print_seconds(rp, profile), rel=1e-9)
 
 
 def test_the_build_volume_ends_at_its_radius_its_height_and_the_bed():
