@@ -347,6 +347,8 @@ def test_audit_file_reads_in_blocks_and_names_the_byte_that_is_not_ascii(box, tm
     with pytest.raises(UnicodeDecodeError) as err:
         audit_file(f, box["profile"])
     assert (err.value.encoding, err.value.start, err.value.end) == ("ascii", 2500, 2501)  # in the file, not the block
+    f.write_text(HEAD + "G0 X0 Y0 Z5\nG0 X500 Y0 Z5")  # the last line without its newline is read too
+    assert [(x.kind, x.line) for x in audit_file(f, box["profile"])[1]] == [("outside", 6)]
 
 
 def test_the_audit_holds_a_file_to_its_floors_and_forgets_what_lies_below_them():
