@@ -76,6 +76,9 @@ def test_idle_printer_is_ready_with_temperatures_and_preheat_heats_it(board, dae
     result = run_cli("preheat", "PLA", "--socket", d.sock)  # the profile's PLA: 180 / 70 °C
     assert result.returncode == 0 and "> M104 S180" in result.stdout and "> M140 S70" in result.stdout
     poll(lambda: link(d)["temperatures"]["hotend"]["actual"] > 100, "the hotend heats while idle")
+    # The history keeps a sample a second, so its last one may lag the live reading by a second.
+    poll(lambda: d.api("GET", "/printer/temperatures")["samples"][-1]["hotend"]["actual"] > 100,
+         "the history shows it heating")
     samples = d.api("GET", "/printer/temperatures")["samples"]
     hotend = [s["hotend"]["actual"] for s in samples]
     assert hotend[0] < 30 and hotend[-1] > 100 and samples[-1]["hotend"]["target"] == 180
