@@ -413,6 +413,21 @@ def test_one_size_of_arxel_prints_in_the_tallest_whole_part_of_its_edge(box_l0, 
     assert box_l0.report["audit"]["collisions"] == box_l0.report["audit"]["floating"] == 0
 
 
+def test_an_edge_alone_tries_few_whole_parts_whatever_the_shortest_slab():
+    """Each pitch tried costs a measurement of seconds: a profile with a tiny shortest slab
+    adds whole parts only from the fewest pieces the head allows to twice as many (8/3, 8/4,
+    8/5, 8/6 under the stock head), never one per step of its shortest slab."""
+    from arxeld.design.slabs import ALONE_PARTS, candidates
+    from arxeld.profile import Profile
+
+    data = load_profile("anycubic-kossel").model_dump(mode="json")
+    data["wire"]["min_slab_mm"] = 0.0001
+    tiny = Profile.model_validate(data)
+    alone, halvings = candidates(8.0, tiny, alone=True), candidates(8.0, tiny)
+    assert 8 / 3 in alone and set(halvings) < set(alone) and len(alone) - len(halvings) <= ALONE_PARTS
+    assert [round(8 / h, 6) for h in alone if h not in halvings] == [3, 5, 6]
+
+
 def test_multi_level_fixture_has_both_levels(box_l1, box_fine, ulna):
     assert box_l1.report["arxels"]["by_level"] == {"0": 44, "1": 32}
     assert box_fine.report["arxels"]["by_level"] == {"0": 10, "1": 56, "2": 64}

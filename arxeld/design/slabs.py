@@ -23,18 +23,27 @@ edge at up to twice the shortest pitch ends 3 of 90 cases in a dead end).
 
 from __future__ import annotations
 
+import math
+
 from ..cache import remembered
 from ..geometry.nozzle import PLAN_MARGIN_MM, Nozzle
 from .wire import Templates
 
+ALONE_PARTS = 8  # whole-part pitches tried beyond the fewest pieces, for an edge alone in its grid
+
 
 def candidates(edge_mm: float, profile, alone: bool = False) -> list[float]:
-    """Pitches to try for an arxel edge, tallest first: edge/2^k (edge/n for any whole n when
-    the edge is ``alone`` in its grid) under the head, down to the shortest slab (or the
-    first under the head, where the shortest slab skips them all)."""
+    """Pitches to try for an arxel edge, tallest first: edge/2^k under the head, down to the
+    shortest slab (or the first under the head, where the shortest slab skips them all).
+    When the edge is ``alone`` in its grid, also edge/n for the fewest whole pieces n the
+    head allows up to twice as many (at most ``ALONE_PARTS`` more): each candidate costs a
+    measurement of seconds, and a profile's shortest slab may be tiny."""
     tallest, shortest = profile.tallest_beside_tip_mm, profile.min_slab_height_mm
-    parts = range(1, 2 + int(edge_mm / shortest)) if alone else [2 ** k for k in range(40)]
-    under = [edge_mm / n for n in parts if edge_mm / n <= tallest + 1e-9]
+    parts = {2 ** k for k in range(40)}
+    if alone:
+        fewest = max(1, math.ceil(edge_mm / tallest - 1e-9))
+        parts |= set(range(fewest, fewest + min(fewest, ALONE_PARTS) + 1))
+    under = [edge_mm / n for n in sorted(parts) if edge_mm / n <= tallest + 1e-9]
     return [h for h in under if h >= shortest - 1e-9 or h == edge_mm] or under[:1]
 
 
