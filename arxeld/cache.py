@@ -49,19 +49,20 @@ def code_version() -> str:
     return h.hexdigest()[:16]
 
 
-def _file(kind: str, inputs: str) -> tuple[Path, str] | None:
+def _file(kind: str, inputs: str) -> Path | None:
+    """Where the value for ``inputs`` is kept, or None where nothing is kept."""
     where = folder()
     if where is None:
         return None
-    return where, hashlib.sha256(f"{kind}\0{code_version()}\0{inputs}".encode()).hexdigest()[:32] + ".json"
+    return where / (hashlib.sha256(f"{kind}\0{code_version()}\0{inputs}".encode()).hexdigest()[:32] + ".json")
 
 
 def recall(kind: str, inputs: str, valid: Callable[[Any], bool]) -> Any:
     """The value kept for ``inputs`` by this code, if there is one and it is ``valid``; else None."""
-    place = _file(kind, inputs)
-    if place is not None:
+    path = _file(kind, inputs)
+    if path is not None:
         try:
-            value = json.loads((place[0] / place[1]).read_text(encoding="utf-8"))
+            value = json.loads(path.read_text(encoding="utf-8"))
             if valid(value):
                 return value
         except (OSError, ValueError):
@@ -72,17 +73,16 @@ def recall(kind: str, inputs: str, valid: Callable[[Any], bool]) -> Any:
 def keep(kind: str, inputs: str, value: Any) -> None:
     """Keep the JSON-able ``value`` for ``inputs``, whole or not at all: a reader never sees
     half a file, and a folder that cannot be written keeps nothing."""
-    place = _file(kind, inputs)
-    if place is None:
+    path = _file(kind, inputs)
+    if path is None:
         return
-    where, name = place
     tmp = None
     try:
-        where.mkdir(mode=0o700, parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=where, prefix=".tmp-")
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump(value, f)
-        os.replace(tmp, where / name)
+        os.replace(tmp, path)
     except OSError:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)

@@ -99,7 +99,7 @@ def authorise(headers: dict[str, str], method: str, token: str, peer: str, guess
     if given is not None and guesses.check(peer, given.encode("utf-8", "surrogatepass"), token):
         return
     valid = session_value(token).encode()
-    if any(hmac.compare_digest(given.encode(), valid) for given in _sessions(headers)):
+    if any(hmac.compare_digest(value.encode(), valid) for value in _sessions(headers)):
         if method not in SAFE_METHODS and headers.get(PAGE_HEADER[0]) != PAGE_HEADER[1]:
             raise HttpError(403, "a change made with the page's session needs the header X-Requested-With: arxeld")
         return
