@@ -828,13 +828,18 @@ def test_neighbour_pairs_are_every_pair_within_reach(which, ulna, box_fine):
     assert len(grid.level_counts()) >= 2 and want.sum() > len(size)
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
 @pytest.mark.parametrize("name", ["anycubic-kossel", "needle"])
-def test_hit_pairs_agree_with_bruteforce_on_random_points(name):
-    """Every (tip, point) pair of random tips and points, with no exemption in play: the k-d
-    search with its boxes, slices and runs finds exactly the pairs the brute-force formula
-    (cone, cone-top disc and head polygon by winding number) says are hit. A box too narrow
-    or a polygon test gone wrong loses pairs; a wrong exact test adds some."""
+def test_hit_pairs_agree_with_bruteforce_on_random_points(name, compiled):
+    """Every (tip, point) pair of random tips and points, with no exemption in play: the
+    compiled search with its cells and height windows, and the k-d search with its boxes,
+    slices and runs, each find exactly the pairs the brute-force formula (cone, cone-top disc
+    and head polygon by winding number) says are hit. A box or cell range too narrow or a
+    polygon test gone wrong loses pairs; a wrong exact test adds some."""
+    from arxeld.geometry import kernel
     from arxeld.geometry.nozzle import Nozzle, Samples, hit_pairs
+
+    assert kernel.available() or not compiled, "the compiled search was not built (pip install -e .)"
 
     profile = load_profile(name)
     tool = bf.Tool.of(profile)
@@ -844,7 +849,8 @@ def test_hit_pairs_agree_with_bruteforce_on_random_points(name):
     points = rng.uniform([-35, -25, 0], [35, 25, 20], (6000, 3))
     far = np.full((len(tips), 3), 1e4)  # moves' ends far away: no joint is exempt
     got = set(zip(*map(np.ndarray.tolist, hit_pairs(nozzle, Samples(tips, np.arange(len(tips)), far, far),
-                                                   Samples(points, np.zeros(len(points), int), points, points)))))
+                                                   Samples(points, np.zeros(len(points), int), points, points),
+                                                   compiled=compiled))))
     dz = points[None, :, 2] - tips[:, None, 2]
     dx, dy = points[None, :, 0] - tips[:, None, 0], points[None, :, 1] - tips[:, None, 1]
     dxy = np.hypot(dx, dy)
@@ -852,6 +858,39 @@ def test_hit_pairs_agree_with_bruteforce_on_random_points(name):
     head = (dz > tool.L) & ((dxy < tool.r + tool.w + tool.L * tool.tan) | tool.under_head(dx, dy))
     want = set(zip(*map(np.ndarray.tolist, np.nonzero(cone | head))))
     assert len(want) > 1000 and {(int(a), int(b)) for a, b in got} == want
+
+
+@pytest.mark.parametrize("name", ["anycubic-kossel", "needle"])
+def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name):
+    """Random moves, sampled, against the points of other random moves: with both joint
+    exemptions, the attached strand, time by move and by a given order, the compiled search
+    gives the same pairs as the numpy one, and the fixture makes every rule decide some pairs
+    (a rule the kernel skipped, or applied to the wrong index, changes the set)."""
+    from arxeld.geometry import kernel
+    from arxeld.geometry.nozzle import Nozzle, hit_pairs, sample_moves
+
+    assert kernel.available(), "the compiled search was not built (pip install -e .)"
+    nozzle = Nozzle.from_profile(load_profile(name))
+    rng = np.random.default_rng(11)
+    # Short moves in a small box, so that joints, attached strands and earlier moves all matter.
+    start = rng.uniform([-10, -10, 0], [10, 10, 5], (120, 3))
+    end = start + rng.normal(0, 1.5, (120, 3))
+    end[::5, :2] = start[::5, :2]  # some vertical moves: their tips are thinned first
+    start[1::2] = end[::2]  # every other move starts where the one before ended: a joint
+    tips = sample_moves(start, end)
+    printed = sample_moves(start, end)
+    attached = np.where(tips.move % 2 == 1, tips.move - 1, -1)
+    order = (tips.move * 0.5, printed.move * 0.5 + rng.uniform(-3, 3, len(printed.move)).round())
+    for kwargs in ({}, {"attached": attached, "later_only": True}, {"later_only": True, "order": order}):
+        want = hit_pairs(nozzle, tips, printed, compiled=False, **kwargs)
+        got = hit_pairs(nozzle, tips, printed, **kwargs)
+        key = [np.sort(ti * len(printed.points) + qi) for ti, qi in (got, want)]
+        assert len(want[0]) > 10_000 and np.array_equal(*key)
+    # Each rule decides pairs here: without it the numpy search finds more.
+    every = hit_pairs(nozzle, tips, printed, compiled=False)
+    later = hit_pairs(nozzle, tips, printed, later_only=True, compiled=False)
+    held = hit_pairs(nozzle, tips, printed, later_only=True, attached=attached, compiled=False)
+    assert len(every[0]) > len(later[0]) > len(held[0])
 
 
 def test_the_budget_swaps_the_heaviest_lighter_shape_in_seeded_order_and_stops_at_the_limit():

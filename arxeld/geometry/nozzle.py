@@ -40,6 +40,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import kernel
+
 EPS_Z = 0.001  # mm: what "above" means where the strand has no width (tests of the bare model)
 STEP_MM = 0.25  # sampling step along moves
 PLAN_MARGIN_MM = 0.1  # extra tip radius while planning: covers sampling and the G-code's rounding
@@ -194,7 +196,7 @@ def _in_boxes(tips: np.ndarray, points: np.ndarray, bounds: tuple[float, float, 
 
 def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndarray | None = None,
               later_only: bool = False, order: tuple[np.ndarray, np.ndarray] | None = None,
-              blocks: int = 16) -> tuple[np.ndarray, np.ndarray]:
+              blocks: int = 16, compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The (tip, printed point) index pairs where the hot end at the tip hits the point.
 
     Candidates come from one 3-D k-d tree query per part of the hot end: for each tip, the
@@ -208,11 +210,21 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
     interleaved slab by slab). Then tips are searched in ``blocks`` runs of time, each
     against what was printed before the run ends: material printed later (the slabs above)
     never enters the search, which matters for the head's wide reach.
+
+    The search runs compiled (``arxeld.geometry.kernel``) where that was built, unless
+    ``compiled`` is false; both searches give the same pairs, in any order.
     """
     empty = np.zeros(0, np.int64)
     if len(tips.points) == 0 or len(printed.points) == 0:
         return empty, empty
     kept = _lowest_on_verticals(tips, nozzle)
+    above = EPS_Z - nozzle.strand  # a point's height over the tip from which its strand touches the tip
+    if compiled and kernel.available():
+        tip_time, q_time = (tips.move[kept], printed.move) if order is None else (order[0][kept], order[1])
+        ti, qi = kernel.search(nozzle, above, tips.points[kept], tips.start[kept], tips.end[kept], tip_time,
+                               None if attached is None else attached[kept], printed.points, q_time,
+                               printed.move, later_only)
+        return kept[ti], qi
     few = tips.points[kept]
     q = printed.points
     # Moves are whole numbers, so "printed before the tip" is a fourth axis of the search
@@ -225,7 +237,6 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
         runs = np.array_split(by_time, min(blocks, len(by_time)))
     else:
         runs = [np.arange(len(kept))]
-    above = EPS_Z - nozzle.strand  # a point's height over the tip from which its strand touches the tip
     # The cone in slices 1 mm tall, each searched as wide as the cone is at its top (a box
     # around the whole cone holds about three times the points it can hit); then the head.
     edges = np.linspace(above, nozzle.cone_length, max(1, math.ceil((nozzle.cone_length - above) / SLICE_MM)) + 1)

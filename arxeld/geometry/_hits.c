@@ -1,0 +1,255 @@
+/* The hot-end collision search of arxeld.geometry.nozzle.hit_pairs, compiled.
+ *
+ * Why C: the search is a loop over nozzle positions, each meeting the few printed points
+ * in its reach. numpy and a k-d tree do it in about 3 µs a position, most of it spent
+ * walking the tree for positions that meet nothing; a plan of 10^5 arxels has tens of
+ * millions of positions. Here each position looks up square cells of printed points,
+ * sorted by height in each cell, and reads only the heights it can meet.
+ *
+ * The rule is nozzle.py's, evaluated with the same floating-point operations in the same
+ * order (built with -ffp-contract=off, so no fused multiply-add changes a rounding):
+ * tests/test_design.py checks this search against the numpy one and against the
+ * independent brute force. It is loaded with ctypes; the module init below only makes
+ * the file an importable extension, so that setuptools builds it and
+ * importlib finds its path.
+ */
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define MAX_CELLS_PER_POINT 4  /* a sparse spread of points gets coarser cells, not a larger grid */
+
+typedef struct {
+    double tip_r;   /* tip radius + half a strand */
+    double tan_theta;
+    double cone_length;
+    double above;   /* dz above which a strand touches the tip */
+    double rho2;    /* joint radius squared */
+    double reach;   /* the cone's top disc, with half a strand */
+    double box[4];  /* the head's sideways bounds around the tip (x0, y0, x1, y1) */
+    const double *poly;  /* head polygon, n_poly (x, y) pairs */
+    int64_t n_poly;
+    int64_t later_only;
+} Model;
+
+typedef struct {
+    const double *pts;       /* (m, 3), sorted by cell, then by height */
+    const double *time;      /* (m) */
+    const int64_t *move;     /* (m) */
+    const int64_t *start;    /* (nx * ny + 1): each cell's first point */
+    const double *top;       /* (nx * ny): each cell's highest point */
+    int64_t nx, ny;
+    double x0, y0, cell;
+} Grid;
+
+static int under_head(const Model *m, double x, double y) {
+    if (hypot(x, y) < m->reach)
+        return 1;
+    int cross = 0;
+    for (int64_t k = 0; k < m->n_poly; k++) {
+        double x0 = m->poly[2 * k], y0 = m->poly[2 * k + 1];
+        int64_t n = (k + 1) % m->n_poly;
+        double x1 = m->poly[2 * n], y1 = m->poly[2 * n + 1];
+        if (y0 == y1)
+            continue;
+        int spans = (y0 > y) != (y1 > y);
+        double at = x0 + (y - y0) * (x1 - x0) / (y1 - y0);
+        cross ^= spans & (x < at);
+    }
+    return cross;
+}
+
+/* First index in [lo, hi) whose height is at least z (heights ascending). */
+static int64_t first_at_least(const double *pts, int64_t lo, int64_t hi, double z) {
+    while (lo < hi) {
+        int64_t mid = lo + (hi - lo) / 2;
+        if (pts[3 * mid + 2] < z)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+/* A cell's index along an axis of n cells, from its coordinate in cells (NaN: 0). */
+static int64_t clamp(double v, int64_t n) { return !(v >= 0) ? 0 : (v >= (double)(n - 1) ? n - 1 : (int64_t)v); }
+
+/* Exemptions and time order of the pair (tip i, point j), once its outline test passed. */
+static int counts(const Model *m, const Grid *g, int64_t i, int64_t j, const double *tip, const double *t_start,
+                  const double *t_end, const double *t_time, const int64_t *attached) {
+    const double *q = g->pts + 3 * j;
+    if (m->later_only && !(g->time[j] < t_time[i]))
+        return 0;
+    const double *ends[2] = {t_start + 3 * i, t_end + 3 * i};
+    for (int e = 0; e < 2; e++) {
+        double d0 = q[0] - ends[e][0], d1 = q[1] - ends[e][1], d2 = q[2] - ends[e][2];
+        if (!(d0 * d0 + d1 * d1 + d2 * d2 >= m->rho2))
+            return 0;
+    }
+    if (attached != NULL && attached[i] == g->move[j]) {
+        const double *p = tip + 3 * i, *s = t_start + 3 * i;
+        double d0 = p[0] - s[0], d1 = p[1] - s[1], d2 = p[2] - s[2];
+        if (d0 * d0 + d1 * d1 + d2 * d2 < m->rho2)
+            return 0;
+    }
+    return 1;
+}
+
+typedef struct {
+    double z;
+    int64_t at;
+} Key;
+
+/* Sort keys by height, stably: insertion sort for short runs, merge sort above. */
+static void sort_keys(Key *a, Key *tmp, int64_t n) {
+    if (n <= 24) {
+        for (int64_t i = 1; i < n; i++) {
+            Key k = a[i];
+            int64_t j = i;
+            for (; j > 0 && a[j - 1].z > k.z; j--)
+                a[j] = a[j - 1];
+            a[j] = k;
+        }
+        return;
+    }
+    int64_t h = n / 2;
+    sort_keys(a, tmp, h);
+    sort_keys(a + h, tmp, n - h);
+    int64_t i = 0, j = h, o = 0;
+    while (i < h && j < n)
+        tmp[o++] = a[j].z < a[i].z ? a[j++] : a[i++];
+    while (i < h)
+        tmp[o++] = a[i++];
+    while (j < n)
+        tmp[o++] = a[j++];
+    memcpy(a, tmp, (size_t)n * sizeof(Key));
+}
+
+/* Sort the printed points into square cells of the plane (a counting sort), and by height
+ * within each cell. Returns 0, or -1 when memory ran out. */
+static int build_grid(Grid *g, const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m,
+                      double cell, int64_t **perm_out, double **pts_out, double **time_out, int64_t **move_out) {
+    double x0 = raw[0], y0 = raw[1], x1 = raw[0], y1 = raw[1];
+    for (int64_t j = 1; j < m; j++) {
+        double x = raw[3 * j], y = raw[3 * j + 1];
+        x0 = x < x0 ? x : x0, x1 = x > x1 ? x : x1;
+        y0 = y < y0 ? y : y0, y1 = y > y1 ? y : y1;
+    }
+    double limit = (double)(m * MAX_CELLS_PER_POINT > 1024 ? m * MAX_CELLS_PER_POINT : 1024);
+    double cells = (floor((x1 - x0) / cell) + 1) * (floor((y1 - y0) / cell) + 1);
+    if (cells > limit)
+        cell *= sqrt(cells / limit) * 1.01;
+    int64_t nx = 1, ny = 1;  /* one cell for a spread that is not finite (each search then meets every point) */
+    if (isfinite(cells))
+        nx = (int64_t)floor((x1 - x0) / cell) + 1, ny = (int64_t)floor((y1 - y0) / cell) + 1;
+    int64_t nc = nx * ny;
+    int64_t *start = calloc((size_t)nc + 1, sizeof(int64_t));
+    double *top = malloc((size_t)nc * sizeof(double));
+    int64_t *key = malloc((size_t)m * sizeof(int64_t));
+    Key *keys = malloc((size_t)m * sizeof(Key)), *tmp = malloc((size_t)m * sizeof(Key));
+    int64_t *perm = malloc((size_t)m * sizeof(int64_t)), *move = malloc((size_t)m * sizeof(int64_t));
+    int64_t *fill = malloc((size_t)nc * sizeof(int64_t));  /* each cell's next free slot */
+    double *pts = malloc((size_t)m * 3 * sizeof(double)), *time = malloc((size_t)m * sizeof(double));
+    if (!start || !top || !key || !keys || !tmp || !perm || !move || !fill || !pts || !time) {
+        free(start), free(top), free(key), free(keys), free(tmp), free(perm), free(move), free(fill), free(pts);
+        free(time);
+        return -1;
+    }
+    for (int64_t j = 0; j < m; j++) {
+        key[j] = clamp(floor((raw[3 * j] - x0) / cell), nx) * ny + clamp(floor((raw[3 * j + 1] - y0) / cell), ny);
+        start[key[j] + 1]++;
+    }
+    for (int64_t c = 0; c < nc; c++)
+        start[c + 1] += start[c];
+    memcpy(fill, start, (size_t)nc * sizeof(int64_t));
+    for (int64_t j = 0; j < m; j++) {
+        int64_t o = fill[key[j]]++;
+        keys[o].z = raw[3 * j + 2], keys[o].at = j;
+    }
+    for (int64_t c = 0; c < nc; c++) {
+        int64_t lo = start[c], hi = start[c + 1];
+        sort_keys(keys + lo, tmp, hi - lo);
+        top[c] = hi > lo ? keys[hi - 1].z : -INFINITY;
+    }
+    for (int64_t o = 0; o < m; o++) {
+        int64_t j = keys[o].at;
+        perm[o] = j, move[o] = raw_move[j], time[o] = raw_time[j];
+        memcpy(pts + 3 * o, raw + 3 * j, 3 * sizeof(double));
+    }
+    free(key), free(keys), free(tmp), free(fill);
+    g->pts = pts, g->time = time, g->move = move, g->start = start, g->top = top;
+    g->nx = nx, g->ny = ny, g->x0 = x0, g->y0 = y0, g->cell = cell;
+    *perm_out = perm, *pts_out = pts, *time_out = time, *move_out = move;
+    return 0;
+}
+
+/* All (tip, point) pairs where the hot end at the tip hits the point: returns how many
+ * there are and writes the first `cap` of them to out_t, out_q (indices into the arrays
+ * given), or -1 when memory ran out. */
+int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
+                         const double *tip, const double *t_start, const double *t_end, const double *t_time,
+                         const int64_t *attached, int64_t n_tip,
+                         const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m,
+                         int64_t *out_t, int64_t *out_q, int64_t cap) {
+    Model md = {model_d[0], model_d[1], model_d[2], model_d[3], model_d[4], model_d[5],
+                {model_d[6], model_d[7], model_d[8], model_d[9]}, poly, n_poly, later_only};
+    const Model *mo = &md;
+    double cone_r = md.tip_r + fmax(md.cone_length, 0.0) * md.tan_theta;
+    if (n_tip == 0 || m == 0)
+        return 0;
+    Grid grid;
+    int64_t *perm, *move;
+    double *pts, *time;
+    if (build_grid(&grid, raw, raw_time, raw_move, m, cone_r > 0.25 ? cone_r : 0.25, &perm, &pts, &time, &move))
+        return -1;
+    const Grid *g = &grid;
+    const double slack = 1e-6;  /* mm: the cells and height windows are searched this much wider */
+    int64_t found = 0;
+    for (int64_t i = 0; i < n_tip; i++) {
+        const double *p = tip + 3 * i;
+        for (int part = 0; part < 2; part++) {  /* the cone, then the head */
+            double bx0 = part ? mo->box[0] : -cone_r, by0 = part ? mo->box[1] : -cone_r;
+            double bx1 = part ? mo->box[2] : cone_r, by1 = part ? mo->box[3] : cone_r;
+            double z_lo = p[2] + (part ? mo->cone_length : mo->above) - slack;
+            double z_hi = p[2] + mo->cone_length + slack;
+            int64_t cx0 = clamp(floor((p[0] + bx0 - slack - g->x0) / g->cell), g->nx);
+            int64_t cx1 = clamp(floor((p[0] + bx1 + slack - g->x0) / g->cell), g->nx);
+            int64_t cy0 = clamp(floor((p[1] + by0 - slack - g->y0) / g->cell), g->ny);
+            int64_t cy1 = clamp(floor((p[1] + by1 + slack - g->y0) / g->cell), g->ny);
+            for (int64_t cx = cx0; cx <= cx1; cx++) {
+                for (int64_t cy = cy0; cy <= cy1; cy++) {
+                    int64_t c = cx * g->ny + cy;
+                    int64_t lo = g->start[c], hi = g->start[c + 1];
+                    if (lo == hi || g->top[c] < z_lo)
+                        continue;
+                    for (int64_t j = first_at_least(g->pts, lo, hi, z_lo); j < hi; j++) {
+                        const double *q = g->pts + 3 * j;
+                        if (!part && q[2] > z_hi)
+                            break;
+                        double dz = q[2] - p[2];
+                        double dx = q[0] - p[0], dy = q[1] - p[1];
+                        int hit = part ? (dz > mo->cone_length && under_head(mo, dx, dy))
+                                       : (dz > mo->above && dz <= mo->cone_length
+                                          && hypot(dx, dy) < mo->tip_r + fmax(dz, 0.0) * mo->tan_theta);
+                        if (hit && counts(mo, g, i, j, tip, t_start, t_end, t_time, attached)) {
+                            if (found < cap) {
+                                out_t[found] = i;
+                                out_q[found] = perm[j];
+                            }
+                            found++;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    free(perm), free(pts), free(time), free(move), free((void *)g->start), free((void *)g->top);
+    return found;
+}
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_hits",
+                                    "arxeld's compiled collision search, loaded with ctypes", -1, NULL};
+
+PyMODINIT_FUNC PyInit__hits(void) { return PyModule_Create(&module); }

@@ -1,0 +1,76 @@
+"""The compiled collision search (``_hits.c``), loaded with ctypes.
+
+``nozzle.hit_pairs`` uses it when it was built (``pip install`` compiles it; a machine
+without a C compiler still installs, and then searches with numpy and k-d trees, about ten
+times slower on a planned G-code). Both searches apply the one rule of ``nozzle.py``;
+``ARXELD_KERNEL=0`` in the environment makes every search use numpy, which is how the
+tests and the benchmarks compare them.
+
+The printed points are sorted into square cells of the plane, and by height within each
+cell: a nozzle position reads only the cells under the cone's or the head's outline and,
+in each, only the heights that part can meet.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import os
+
+import numpy as np
+
+__all__ = ["available", "search"]
+
+_F64 = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
+_I64 = np.ctypeslib.ndpointer(np.int64, flags="C_CONTIGUOUS")
+
+
+def _load():
+    if os.environ.get("ARXELD_KERNEL", "1") == "0":
+        return None
+    spec = importlib.util.find_spec("arxeld.geometry._hits")
+    if spec is None or spec.origin is None:
+        return None
+    fn = ctypes.CDLL(spec.origin).arxeld_hit_pairs
+    fn.restype = ctypes.c_int64
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    fn.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, _F64, ptr, i64, _F64, _F64, _I64, i64, _I64, _I64, i64]
+    return fn
+
+
+_fn = _load()
+
+
+def available() -> bool:
+    """Whether searches run compiled."""
+    return _fn is not None
+
+
+def search(nozzle, above: float, tips: np.ndarray, t_start: np.ndarray, t_end: np.ndarray, t_time: np.ndarray,
+           attached: np.ndarray | None, points: np.ndarray, p_time: np.ndarray, p_move: np.ndarray,
+           later_only: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The (tip, point) index pairs where the hot end at ``tips[i]`` hits ``points[j]`` under
+    ``nozzle.hit_pairs``'s rule (``above``: the height over the tip from which a strand
+    touches it): with ``later_only``, only points whose time is below the
+    tip's; never points within ρ of the tip's move's ends, nor, while the tip is within ρ of
+    its move's start, the points of move ``attached[i]``."""
+    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+    model = f64([nozzle.tip_radius + nozzle.strand, nozzle.tan_theta, nozzle.cone_length, above,
+                 nozzle.joint_radius ** 2, nozzle.reach, *nozzle.bounds(None)])
+    n_poly = len(nozzle.head) if len(nozzle.head) >= 3 else 0
+    poly = f64(np.asarray(nozzle.head, dtype=np.float64).reshape(-1) if n_poly else np.zeros(2))
+    tips, t_start, t_end, t_time = f64(tips), f64(t_start), f64(t_end), f64(t_time)
+    points, p_time, p_move = f64(points), f64(p_time), i64(p_move)
+    att = i64(attached) if attached is not None else None
+    cap = max(1024, len(tips))
+    while True:
+        out_t, out_q = np.empty(cap, np.int64), np.empty(cap, np.int64)
+        found = _fn(model, poly, n_poly, int(later_only), tips, t_start, t_end, t_time,
+                    att.ctypes.data if att is not None else None, len(tips),
+                    points, p_time, p_move, len(points), out_t, out_q, cap)
+        if found < 0:
+            raise MemoryError("the collision search ran out of memory")
+        if found <= cap:
+            return out_t[:found], out_q[:found]
+        cap = found
