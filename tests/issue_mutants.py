@@ -1,10 +1,19 @@
 #!/usr/bin/env python3
 """Issue 13's list of changes that no test used to notice (and issue 16's G-code that holds the
 whole path): apply each, run the test meant to catch it, and restore. Prints killed/survived
-per mutant."""
-import subprocess, sys
+per mutant. A mutant of the numpy search runs its test with the compiled one switched off
+(NUMPY); a mutant of the C file is compiled in place for its test, and the original after."""
+import importlib.util, os, subprocess, sys, sysconfig
 from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
+NUMPY = {"ARXELD_KERNEL": "0"}
+
+
+def compile_kernel() -> None:
+    so = importlib.util.find_spec("arxeld.geometry._hits").origin
+    subprocess.run(["cc", "-O2", "-ffp-contract=off", "-shared", "-fPIC", "-I" + sysconfig.get_paths()["include"],
+                    str(ROOT / "arxeld/geometry/_hits.c"), "-o", so], check=True)
+
 M = [
  ("budget's re-check of a swap", "arxeld/design/solver.py",
   '        R = self.R\n        if not R.self_ok[leaf] >> s & 1:', '        R = self.R\n        return True\n        if not R.self_ok[leaf] >> s & 1:',
@@ -16,7 +25,8 @@ M = [
   "        if target < 0 or backtracks > limit:", "        if True:",
   "tests/test_physics.py::test_a_crowded_notch_needs_backjumps_and_plans"),
  ("audit forgets its active set between chunks", "arxeld/gcode/audit.py",
-  "            act_pts, act_move = pts_all[keep], move_all[keep]", "            act_pts, act_move = pts_all[:0], move_all[:0]",
+  "            self.active.add(tips.points[new], new_tags)\n",
+  "            self.active = ActiveSet(2 * nozzle.head_reach, tags=3)\n",
   "tests/test_physics.py::test_audit_keeps_what_later_strokes_can_hit_across_chunks"),
  ("fixed fidelity of 1.0", "arxeld/design/fidelity.py",
   'return {"fidelity": mean(kept.astype(np.float64)) if designed.any() else 1.0,', 'return {"fidelity": 1.0,',
@@ -26,12 +36,18 @@ M = [
   "tests/test_physics.py::test_every_travel_lifts_the_clearance_off_the_exit_and_onto_the_entry"),
  ("previous strand exempt everywhere", "arxeld/geometry/nozzle.py",
   "        keep = ~(near_start & (printed.move[qi] == attached[ti]))", "        keep = ~(printed.move[qi] == attached[ti])",
+  "tests/test_physics.py::test_a_strand_still_attached_is_exempt_only_near_the_joint", NUMPY),
+ ("previous strand exempt everywhere, compiled", "arxeld/geometry/_hits.c",
+  "        if (d0 * d0 + d1 * d1 + d2 * d2 < m->rho2)\n            return 0;", "        if (1)\n            return 0;",
   "tests/test_physics.py::test_a_strand_still_attached_is_exempt_only_near_the_joint"),
  ("no strand width", "arxeld/geometry/nozzle.py",
   "                   strand=profile.wire.line_width_mm / 2,", "                   strand=0.0,",
   "tests/test_toolpath.py::test_audit_catches_a_seeded_fault_with_its_line"),
  ("no print head above the cone", "arxeld/geometry/nozzle.py",
   "                hit[hit] = nozzle._under_head(dxy[hit])", "                hit[hit] = np.hypot(dxy[hit, 0], dxy[hit, 1]) < nozzle.reach",
+  "tests/test_toolpath.py::test_audit_catches_a_seeded_fault_with_its_line", NUMPY),
+ ("no print head above the cone, compiled", "arxeld/geometry/_hits.c",
+  "        cross ^= spans & (x < at);", "        cross ^= 0;",
   "tests/test_toolpath.py::test_audit_catches_a_seeded_fault_with_its_line"),
  ("G-code fills the whole path for every chunk", "arxeld/design/toolpath.py",
   '        p1 = int(np.searchsorted(self.out, b, "left"))\n', '        p1 = len(self.pos)\n        p0 = 0\n',
@@ -42,7 +58,7 @@ M = [
   "tests/test_design.py::test_pair_tables_agree_with_brute_force"),
 ]
 only = sys.argv[1:]
-for name, path, old, new, test in M:
+for name, path, old, new, test, *env in M:
     if only and not any(o in name for o in only):
         continue
     f = ROOT / path
@@ -50,8 +66,12 @@ for name, path, old, new, test in M:
     assert src.count(old) == 1, (name, src.count(old))
     f.write_text(src.replace(old, new))
     try:
+        if path.endswith(".c"):
+            compile_kernel()
         r = subprocess.run([str(ROOT / ".venv/bin/python"), "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
-                           cwd=ROOT, capture_output=True, text=True, timeout=900)
+                           cwd=ROOT, capture_output=True, text=True, timeout=900, env={**os.environ, **(env[0] if env else {})})
     finally:
         f.write_text(src)
+        if path.endswith(".c"):
+            compile_kernel()
     print(f"{'killed' if r.returncode else 'SURVIVED'}: {name} ({test.split('::')[1]})", flush=True)

@@ -369,7 +369,8 @@ def test_the_audit_holds_a_file_to_its_floors_and_forgets_what_lies_below_them()
     auditor.feed(text)
     _, findings = auditor.finish()
     assert findings == []
-    span = auditor.act_pts[:, 2].max() - auditor.act_pts[:, 2].min()
+    held = np.concatenate([p for parts in auditor.active.cells.values() for p, _ in parts])
+    span = held[:, 2].max() - held[:, 2].min()
     assert span < 2.0 + 2 * profile.nozzle.joint_radius_mm, span  # not the whole 80 mm tower
     dipped = text.replace("; floor 40.000\n", "; floor 40.000\nG0 X-50 Y0 Z38\n")
     line = dipped.splitlines().index("G0 X-50 Y0 Z38") + 1

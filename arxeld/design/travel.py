@@ -21,6 +21,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ..geometry.active import ActiveSet
 from ..geometry.nozzle import Nozzle, Samples, hit_pairs, sample_moves
 
 CHUNK = 512  # travels checked at once
@@ -45,13 +46,13 @@ def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, segments: Se
     # The lowest either end of each travel and of every travel after it; the rest a chunk at a time.
     future_low = np.minimum(exit_[:-1, 2] + clearance, entry[1:, 2] + clearance)
     future_low = np.minimum.accumulate(future_low[::-1])[::-1]
-    active = _Active(2 * nozzle.head_reach)
+    active = ActiveSet(2 * nozzle.head_reach, tags=1)
     for c, a in enumerate(range(0, k - 1, CHUNK)):
         b = min(a + CHUNK, k - 1)
         # Pieces a to b - 1 join the active set (travel t meets the pieces up to t).
         seg_a, seg_b, seg_piece = segments(a, b)
         new = sample_moves(seg_a, seg_b)
-        active.add(new.points, seg_piece[new.move])
+        active.add(new.points, seg_piece[new.move][:, None])
         floor = future_low[a] - nozzle.strand - 1e-6  # lower, a strand touches no tip from travel a on
         if c % SWEEP == 0:
             active.drop_below(floor)
@@ -59,64 +60,11 @@ def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, segments: Se
                             np.column_stack([entry[a + 1:b + 1, :2], entry[a + 1:b + 1, 2] + clearance]), first_move=a)
         lo = tips.points[:, :2].min(axis=0) - nozzle.head_reach
         hi = tips.points[:, :2].max(axis=0) + nozzle.head_reach
-        q, q_time = active.within(lo, hi, floor)
+        q, tags = active.within(lo, hi, floor)
+        q_time = tags[:, 0]
         printed = Samples(q, q_time, q, q)  # hit_pairs reads a printed sample's point and time only
         ti, _ = hit_pairs(nozzle, tips, printed, later_only=True, order=(tips.move + 1, q_time))
         clear[np.unique(tips.move[ti])] = False
     rise[1:][clear] = exit_[:-1, 2][clear] + clearance
     arrive[1:][clear] = entry[1:, 2][clear] + clearance
     return rise, arrive
-
-
-class _Active:
-    """The printed sample points that a later travel may still reach, by square cells: a chunk
-    of travels meets only the cells under its box, so its cost follows what lies near it,
-    not the whole active set (a floor's worth, which grows with the part). What lies below
-    the floor is dropped from the cells a chunk meets, and from all of them every ``SWEEP``
-    chunks; dropping it sooner or later changes no finding, since nothing from there on can
-    reach it."""
-
-    def __init__(self, cell: float) -> None:
-        self.cell = cell
-        self.cells: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
-
-    def add(self, points: np.ndarray, time: np.ndarray) -> None:
-        """Points (n, 3) printed at ``time`` (their piece) join their cells: one sort, then one
-        append per cell they fall in."""
-        key = np.floor(points[:, :2] / self.cell).astype(np.int64)
-        order = np.lexsort((key[:, 1], key[:, 0]))
-        key, points, time = key[order], points[order], time[order]
-        cut = np.flatnonzero(np.any(key[1:] != key[:-1], axis=1)) + 1
-        for lo, hi in zip(np.concatenate([[0], cut]).tolist(), np.concatenate([cut, [len(key)]]).tolist()):
-            self.cells.setdefault((int(key[lo, 0]), int(key[lo, 1])), []).append((points[lo:hi], time[lo:hi]))
-
-    def _merged(self, at: tuple[int, int], floor: float) -> tuple[np.ndarray, np.ndarray]:
-        """One cell's points above ``floor``, stored back as one array (the cell goes when empty)."""
-        parts = self.cells[at]
-        pts = np.concatenate([p for p, _ in parts]) if len(parts) > 1 else parts[0][0]
-        time = np.concatenate([t for _, t in parts]) if len(parts) > 1 else parts[0][1]
-        keep = pts[:, 2] > floor
-        pts, time = pts[keep], time[keep]
-        if len(pts):
-            self.cells[at] = [(pts, time)]
-        else:
-            del self.cells[at]
-        return pts, time
-
-    def within(self, lo: np.ndarray, hi: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
-        """The points above ``floor`` inside the box ``lo`` .. ``hi`` (xy, bounds included), and
-        their times."""
-        c0, c1 = np.floor(lo / self.cell).astype(np.int64), np.floor(hi / self.cell).astype(np.int64)
-        found = [self._merged(at, floor) for at in
-                 ((x, y) for x in range(int(c0[0]), int(c1[0]) + 1) for y in range(int(c0[1]), int(c1[1]) + 1))
-                 if at in self.cells]
-        if not found:
-            return np.zeros((0, 3)), np.zeros(0, np.int64)
-        pts, time = np.concatenate([p for p, _ in found]), np.concatenate([t for _, t in found])
-        inside = np.all((pts[:, :2] >= lo) & (pts[:, :2] <= hi), axis=1)
-        return pts[inside], time[inside]
-
-    def drop_below(self, floor: float) -> None:
-        """Drop, from every cell, the points at or below ``floor``."""
-        for at in list(self.cells):
-            self._merged(at, floor)

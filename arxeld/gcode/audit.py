@@ -21,16 +21,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..errors import CancelToken
-from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves
+from ..geometry.active import ActiveSet
+from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves, supported_starts
 from .estimate import print_seconds
 from .replay import Parser, Replay, replay
 
 __all__ = ["Auditor", "Finding", "Totals", "audit", "audit_file", "replay", "Replay"]
 
 READ_BYTES = 4 << 20  # how much of a file the audit replays at once
+SWEEP = 64  # chunks between two sweeps of the whole active set for what is out of reach
 
 
 @dataclass
@@ -68,8 +69,10 @@ class Auditor:
         self.counts = {"collision": 0, "floating": 0, "outside": 0, "floor": 0}
         # Moves not yet cut into strokes: the last stroke may go on in the next chunk.
         self.pend_pts, self.pend_ext, self.pend_line = self.parser.pos[None].copy(), np.zeros(0, bool), np.zeros(0, np.int64)
-        # The active set: printed sample points, the stroke and the line that printed each.
-        self.act_pts, self.act_move, self.act_line = np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        # The active set: printed sample points, tagged with the stroke and the line that printed
+        # each and its place in print order; ``drop_z``: what lies at or below it is out of reach.
+        self.active = ActiveSet(2 * self.nozzle.head_reach, tags=3)
+        self.printed_samples, self.drop_z, self.chunks = 0, -np.inf, 0
         self.strokes = 0  # strokes checked so far
         self.prev_printed = False  # whether the last checked stroke printed
         self.floor_lines, self.floor_z = np.array([0]), np.array([-np.inf])  # running maximum of announced floors
@@ -151,49 +154,42 @@ class Auditor:
             tips = sample_moves(s_start[a:b], s_end[a:b], first_move=first + a)
             mine = a + np.flatnonzero(s_ext[a:b])
             new = np.flatnonzero(s_ext[tips.move - first])  # a printing stroke's tips are the points it prints
-            pts_all = np.concatenate([self.act_pts, tips.points[new]])
-            move_all = np.concatenate([self.act_move, tips.move[new]])
-            line_all = np.concatenate([self.act_line, s_line[tips.move[new] - first]])
-            # The chunk's tips lie on its strokes, between their ends.
+            seq = self.printed_samples + np.arange(len(new))
+            self.printed_samples += len(new)
+            new_tags = np.column_stack([tips.move[new], s_line[tips.move[new] - first], seq])
+            # The chunk's tips lie on its strokes, between their ends: what it may meet is what
+            # lies within the head's reach of their box, its own printed points among it.
             lo = np.minimum(s_start[a:b, :2].min(axis=0), s_end[a:b, :2].min(axis=0)) - nozzle.head_reach
             hi = np.maximum(s_start[a:b, :2].max(axis=0), s_end[a:b, :2].max(axis=0)) + nozzle.head_reach
-            x, y = pts_all[:, 0], pts_all[:, 1]
-            box = np.flatnonzero((x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]))
-            q = pts_all[box]
-            printed = Samples(q, move_all[box], q, q)  # hit_pairs reads a printed sample's point and stroke only
+            old_q, old_tags = self.active.within(lo, hi, self.drop_z)
+            q = np.concatenate([old_q, tips.points[new]])
+            tags = np.concatenate([old_tags, new_tags])
+            printed = Samples(q, tags[:, 0], q, q)  # hit_pairs reads a printed sample's point and stroke only
             # A tip stays attached to the stroke just before its own when that one printed and ended here.
             attached = np.where(prev_printed[tips.move - first], tips.move - 1, -1)
             ti, qi = hit_pairs(nozzle, tips, printed, attached=attached, later_only=True)
             if len(ti) and self.counts["collision"] < self.limit:
                 # Each stroke's first tip that hits, and the earliest printed point it hits.
-                by_tip = np.lexsort((qi, ti))
+                by_tip = np.lexsort((tags[qi, 2], ti))
                 ti, qi = ti[by_tip], qi[by_tip]
                 one = np.unique(tips.move[ti], return_index=True)[1]
                 for i, j in zip(ti[one][:self.limit], qi[one][:self.limit]):
                     self._add("collision", int(s_line[tips.move[i] - first]),
                               f"the nozzle at {np.round(tips.points[i], 3).tolist()} hits material printed by line "
-                              f"{int(line_all[box[j]])} at {np.round(printed.points[j], 3).tolist()}")
+                              f"{int(tags[j, 1])} at {np.round(q[j], 3).tolist()}")
             # Support: every printing stroke that does not continue a printing stroke starts
             # on the bed or within ρ of material printed by an earlier stroke.
             starts = mine[~prev_printed[mine] & (s_start[mine, 2] > EPS_Z)]
             if len(starts):
-                supported = np.zeros(len(starts), bool)
-                # Only the points in the starts' box, grown by ρ, can be that close.
-                near = np.flatnonzero(np.all((q >= s_start[starts].min(axis=0) - nozzle.joint_radius)
-                                             & (q <= s_start[starts].max(axis=0) + nozzle.joint_radius), axis=1))
-                if len(near):
-                    fast = {"balanced_tree": False, "compact_nodes": False}
-                    pairs = cKDTree(s_start[starts], **fast).sparse_distance_matrix(
-                        cKDTree(q[near], **fast), nozzle.joint_radius - 1e-9, output_type="ndarray")
-                    pairs["j"] = near[pairs["j"]]
-                    earlier = printed.move[pairs["j"]] < first + starts[pairs["i"]]
-                    supported[pairs["i"][earlier]] = True
+                supported = supported_starts(s_start[starts], first + starts, q, tags[:, 0], nozzle.joint_radius - 1e-9)
                 for i in starts[~supported][:self.limit - self.counts["floating"]]:
                     self._add("floating", int(s_line[i]), f"printing starts at {np.round(s_start[i], 3).tolist()}, "
                               "neither on the bed nor on printed material")
-            keep = pts_all[:, 2] > later_floor[b - 1] - max(nozzle.joint_radius, nozzle.strand)
-            act_pts, act_move = pts_all[keep], move_all[keep]
-            self.act_pts, self.act_move, self.act_line = act_pts, act_move, line_all[keep]
+            self.active.add(tips.points[new], new_tags)
+            self.drop_z = later_floor[b - 1] - max(nozzle.joint_radius, nozzle.strand)
+            self.chunks += 1
+            if self.chunks % SWEEP == 0:
+                self.active.drop_below(self.drop_z)
 
 
 def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,

@@ -202,7 +202,7 @@ int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_po
     Grid grid;
     int64_t *perm, *move;
     double *pts, *time;
-    if (build_grid(&grid, raw, raw_time, raw_move, m, cone_r > 0.25 ? cone_r : 0.25, &perm, &pts, &time, &move))
+    if (build_grid(&grid, raw, raw_time, raw_move, m, model_d[10], &perm, &pts, &time, &move))
         return -1;
     const Grid *g = &grid;
     const double slack = 1e-6;  /* mm: the cells and height windows are searched this much wider */
@@ -247,6 +247,73 @@ int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_po
     }
     free(perm), free(pts), free(time), free(move), free((void *)g->start), free((void *)g->top);
     return found;
+}
+
+/* Which starts have a point of an earlier time within `radius` (distance at most radius):
+ * writes 1 or 0 to out[k] per start; returns 0, or -1 when memory ran out. Only the points
+ * in the starts' box, grown by the radius, are sorted into cells. */
+int64_t arxeld_supported(const double *starts, const double *s_time, int64_t n_start, const double *raw,
+                         const double *raw_time, int64_t m, double radius, uint8_t *out) {
+    memset(out, 0, (size_t)n_start);
+    if (n_start == 0 || m == 0)
+        return 0;
+    double lo[3], hi[3];
+    for (int a = 0; a < 3; a++)
+        lo[a] = hi[a] = starts[a];
+    for (int64_t k = 1; k < n_start; k++)
+        for (int a = 0; a < 3; a++)
+            lo[a] = fmin(lo[a], starts[3 * k + a]), hi[a] = fmax(hi[a], starts[3 * k + a]);
+    double *near = malloc((size_t)m * 3 * sizeof(double)), *near_time = malloc((size_t)m * sizeof(double));
+    int64_t *near_move = calloc((size_t)m, sizeof(int64_t));
+    if (!near || !near_time || !near_move) {
+        free(near), free(near_time), free(near_move);
+        return -1;
+    }
+    int64_t n = 0;
+    for (int64_t j = 0; j < m; j++) {
+        const double *q = raw + 3 * j;
+        double r = radius + 1e-6;
+        if (q[0] >= lo[0] - r && q[0] <= hi[0] + r && q[1] >= lo[1] - r && q[1] <= hi[1] + r && q[2] >= lo[2] - r
+            && q[2] <= hi[2] + r) {
+            memcpy(near + 3 * n, q, 3 * sizeof(double));
+            near_time[n++] = raw_time[j];
+        }
+    }
+    Grid g;
+    int64_t *perm, *move;
+    double *pts, *time;
+    int failed = n > 0 && build_grid(&g, near, near_time, near_move, n, radius > 0.05 ? radius : 0.05, &perm, &pts,
+                                     &time, &move);
+    free(near), free(near_time), free(near_move);
+    if (failed)
+        return -1;
+    if (n == 0)
+        return 0;
+    double r2 = radius * radius;
+    for (int64_t k = 0; k < n_start; k++) {
+        const double *s = starts + 3 * k;
+        double r = radius + 1e-6;  /* mm: cells searched a little wider */
+        int64_t cx0 = clamp(floor((s[0] - r - g.x0) / g.cell), g.nx), cx1 = clamp(floor((s[0] + r - g.x0) / g.cell), g.nx);
+        int64_t cy0 = clamp(floor((s[1] - r - g.y0) / g.cell), g.ny), cy1 = clamp(floor((s[1] + r - g.y0) / g.cell), g.ny);
+        for (int64_t cx = cx0; cx <= cx1 && !out[k]; cx++) {
+            for (int64_t cy = cy0; cy <= cy1 && !out[k]; cy++) {
+                int64_t c = cx * g.ny + cy;
+                int64_t hi_c = g.start[c + 1];
+                for (int64_t j = first_at_least(g.pts, g.start[c], hi_c, s[2] - r); j < hi_c; j++) {
+                    const double *q = g.pts + 3 * j;
+                    if (q[2] > s[2] + r)
+                        break;
+                    double d0 = q[0] - s[0], d1 = q[1] - s[1], d2 = q[2] - s[2];
+                    if (d0 * d0 + d1 * d1 + d2 * d2 <= r2 && g.time[j] < s_time[k]) {
+                        out[k] = 1;
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    free(perm), free(pts), free(time), free(move), free((void *)g.start), free((void *)g.top);
+    return 0;
 }
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_hits",

@@ -19,7 +19,9 @@ import os
 
 import numpy as np
 
-__all__ = ["available", "search"]
+__all__ = ["available", "search", "supported"]
+
+CELL = float(os.environ.get("CELLF", "1.0"))
 
 _F64 = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
 _I64 = np.ctypeslib.ndpointer(np.int64, flags="C_CONTIGUOUS")
@@ -31,19 +33,40 @@ def _load():
     spec = importlib.util.find_spec("arxeld.geometry._hits")
     if spec is None or spec.origin is None:
         return None
-    fn = ctypes.CDLL(spec.origin).arxeld_hit_pairs
-    fn.restype = ctypes.c_int64
+    lib = ctypes.CDLL(spec.origin)
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    fn.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, _F64, ptr, i64, _F64, _F64, _I64, i64, _I64, _I64, i64]
-    return fn
+    lib.arxeld_hit_pairs.restype = lib.arxeld_supported.restype = i64
+    lib.arxeld_hit_pairs.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, _F64, ptr, i64, _F64, _F64, _I64, i64,
+                                     _I64, _I64, i64]
+    lib.arxeld_supported.argtypes = [_F64, _F64, i64, _F64, _F64, i64, ctypes.c_double,
+                                     np.ctypeslib.ndpointer(np.uint8, flags="C_CONTIGUOUS")]
+    return lib
 
 
-_fn = _load()
+_lib = _load()
 
 
 def available() -> bool:
     """Whether searches run compiled."""
-    return _fn is not None
+    return _lib is not None
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _i64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def supported(starts: np.ndarray, s_time: np.ndarray, points: np.ndarray, p_time: np.ndarray,
+              radius: float) -> np.ndarray:
+    """Whether each start has a point of an earlier time at most ``radius`` away."""
+    out = np.zeros(len(starts), np.uint8)
+    if _lib.arxeld_supported(_f64(starts), _f64(s_time), len(starts), _f64(points), _f64(p_time), len(points),
+                             float(radius), out) < 0:
+        raise MemoryError("the support search ran out of memory")
+    return out.astype(bool)
 
 
 def search(nozzle, above: float, tips: np.ndarray, t_start: np.ndarray, t_end: np.ndarray, t_time: np.ndarray,
@@ -54,19 +77,17 @@ def search(nozzle, above: float, tips: np.ndarray, t_start: np.ndarray, t_end: n
     touches it): with ``later_only``, only points whose time is below the
     tip's; never points within ρ of the tip's move's ends, nor, while the tip is within ρ of
     its move's start, the points of move ``attached[i]``."""
-    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
-    model = f64([nozzle.tip_radius + nozzle.strand, nozzle.tan_theta, nozzle.cone_length, above,
-                 nozzle.joint_radius ** 2, nozzle.reach, *nozzle.bounds(None)])
+    model = _f64([nozzle.tip_radius + nozzle.strand, nozzle.tan_theta, nozzle.cone_length, above,
+                 nozzle.joint_radius ** 2, nozzle.reach, *nozzle.bounds(None), max(CELL * nozzle.reach, 0.1)])
     n_poly = len(nozzle.head) if len(nozzle.head) >= 3 else 0
-    poly = f64(np.asarray(nozzle.head, dtype=np.float64).reshape(-1) if n_poly else np.zeros(2))
-    tips, t_start, t_end, t_time = f64(tips), f64(t_start), f64(t_end), f64(t_time)
-    points, p_time, p_move = f64(points), f64(p_time), i64(p_move)
-    att = i64(attached) if attached is not None else None
+    poly = _f64(np.asarray(nozzle.head, dtype=np.float64).reshape(-1) if n_poly else np.zeros(2))
+    tips, t_start, t_end, t_time = _f64(tips), _f64(t_start), _f64(t_end), _f64(t_time)
+    points, p_time, p_move = _f64(points), _f64(p_time), _i64(p_move)
+    att = _i64(attached) if attached is not None else None
     cap = max(1024, len(tips))
     while True:
         out_t, out_q = np.empty(cap, np.int64), np.empty(cap, np.int64)
-        found = _fn(model, poly, n_poly, int(later_only), tips, t_start, t_end, t_time,
+        found = _lib.arxeld_hit_pairs(model, poly, n_poly, int(later_only), tips, t_start, t_end, t_time,
                     att.ctypes.data if att is not None else None, len(tips),
                     points, p_time, p_move, len(points), out_t, out_q, cap)
         if found < 0:

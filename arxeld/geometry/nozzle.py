@@ -292,3 +292,24 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
         keep = ~(near_start & (printed.move[qi] == attached[ti]))
         ti, qi = ti[keep], qi[keep]
     return ti, qi
+
+
+def supported_starts(starts: np.ndarray, s_time: np.ndarray, points: np.ndarray, p_time: np.ndarray,
+                     radius: float, compiled: bool = True) -> np.ndarray:
+    """Whether each start (k, 3) has a printed point of an earlier time at most ``radius``
+    away: the support rule, with ``radius`` just under ρ. Compiled where that was built."""
+    if len(starts) == 0 or len(points) == 0:
+        return np.zeros(len(starts), bool)
+    if compiled and kernel.available():
+        return kernel.supported(starts, s_time, points, p_time, radius)
+    supported = np.zeros(len(starts), bool)
+    # Only the points in the starts' box, grown by the radius, can be that close.
+    near = np.flatnonzero(np.all((points >= starts.min(axis=0) - radius) & (points <= starts.max(axis=0) + radius),
+                                 axis=1))
+    if len(near):
+        fast = {"balanced_tree": False, "compact_nodes": False}
+        pairs = cKDTree(starts, **fast).sparse_distance_matrix(cKDTree(points[near], **fast), radius,
+                                                               output_type="ndarray")
+        earlier = p_time[near[pairs["j"]]] < s_time[pairs["i"]]
+        supported[pairs["i"][earlier]] = True
+    return supported
