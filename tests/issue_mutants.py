@@ -25,7 +25,7 @@ M = [
   "        if target < 0 or backtracks > limit:", "        if True:",
   "tests/test_physics.py::test_a_crowded_notch_needs_backjumps_and_plans"),
  ("audit forgets its active set between chunks", "arxeld/gcode/audit.py",
-  "            self.active.add(tips.points[new], new_tags)\n",
+  "            self.active.add(made.points, new_tags)\n",
   "            self.active = ActiveSet(2 * nozzle.head_reach, tags=3)\n",
   "tests/test_physics.py::test_audit_keeps_what_later_strokes_can_hit_across_chunks"),
  ("fixed fidelity of 1.0", "arxeld/design/fidelity.py",

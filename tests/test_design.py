@@ -886,6 +886,16 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
         got = hit_pairs(nozzle, tips, printed, **kwargs)
         key = [np.sort(ti * len(printed.points) + qi) for ti, qi in (got, want)]
         assert len(want[0]) > 10_000 and np.array_equal(*key)
+    # Whole moves, sampled and thinned in C: the same triples as sampling them in numpy.
+    from arxeld.geometry.nozzle import move_hits
+
+    time, attached_move = np.arange(len(start)) * 0.5, np.where(np.arange(len(start)) % 2 == 1,
+                                                                np.arange(len(start)) - 1, -1)
+    for kwargs in ({"later_only": False}, {"attached": attached_move}, {}):
+        want = move_hits(nozzle, start, end, time, printed, order[1], compiled=False, **kwargs)
+        got = move_hits(nozzle, start, end, time, printed, order[1], **kwargs)
+        key = [np.sort((m * 10_000 + k) * len(printed.points) + q) for m, k, q in (got, want)]
+        assert len(want[0]) > 10_000 and np.array_equal(*key)
     # Each rule decides pairs here: without it the numpy search finds more.
     every = hit_pairs(nozzle, tips, printed, compiled=False)
     later = hit_pairs(nozzle, tips, printed, later_only=True, compiled=False)

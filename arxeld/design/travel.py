@@ -10,7 +10,7 @@ before it under the nozzle model (the planner's margin included, as the solver c
 strokes); elsewhere it goes over everything as before. A travel prints nothing, so each is
 chosen alone: what a travel clears depends only on what was printed before it.
 
-The check is the audit's (``nozzle.hit_pairs``), in chunks of travels in print order against
+The check is the audit's (``nozzle.move_hits``), in chunks of travels in print order against
 an active set of printed samples that drops what no later travel can reach below it, so it
 stays linear in the length of the print.
 """
@@ -22,7 +22,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..geometry.active import ActiveSet
-from ..geometry.nozzle import Nozzle, Samples, hit_pairs, sample_moves
+from ..geometry.nozzle import Nozzle, Samples, move_hits, sample_moves
 
 CHUNK = 512  # travels checked at once
 SWEEP = 64  # chunks between two sweeps of the whole active set for what no later travel can reach
@@ -56,15 +56,14 @@ def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, segments: Se
         floor = future_low[a] - nozzle.strand - 1e-6  # lower, a strand touches no tip from travel a on
         if c % SWEEP == 0:
             active.drop_below(floor)
-        tips = sample_moves(np.column_stack([exit_[a:b, :2], exit_[a:b, 2] + clearance]),
-                            np.column_stack([entry[a + 1:b + 1, :2], entry[a + 1:b + 1, 2] + clearance]), first_move=a)
-        lo = tips.points[:, :2].min(axis=0) - nozzle.head_reach
-        hi = tips.points[:, :2].max(axis=0) + nozzle.head_reach
+        lifted = np.column_stack([exit_[a:b, :2], exit_[a:b, 2] + clearance])
+        over = np.column_stack([entry[a + 1:b + 1, :2], entry[a + 1:b + 1, 2] + clearance])
+        lo = np.minimum(lifted[:, :2].min(axis=0), over[:, :2].min(axis=0)) - nozzle.head_reach
+        hi = np.maximum(lifted[:, :2].max(axis=0), over[:, :2].max(axis=0)) + nozzle.head_reach
         q, tags = active.within(lo, hi, floor)
-        q_time = tags[:, 0]
-        printed = Samples(q, q_time, q, q)  # hit_pairs reads a printed sample's point and time only
-        ti, _ = hit_pairs(nozzle, tips, printed, later_only=True, order=(tips.move + 1, q_time))
-        clear[np.unique(tips.move[ti])] = False
+        printed = Samples(q, tags[:, 0], q, q)  # move_hits reads a printed sample's point and time only
+        hit, _, _ = move_hits(nozzle, lifted, over, np.arange(a, b) + 1, printed, tags[:, 0])
+        clear[a + np.unique(hit)] = False
     rise[1:][clear] = exit_[:-1, 2][clear] + clearance
     arrive[1:][clear] = entry[1:, 2][clear] + clearance
     return rise, arrive

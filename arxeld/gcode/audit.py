@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import CancelToken
 from ..geometry.active import ActiveSet
-from ..geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs, merge_collinear, sample_moves, supported_starts
+from ..geometry.nozzle import EPS_Z, Nozzle, Samples, merge_collinear, move_hits, sample_moves, supported_starts
 from .estimate import print_seconds
 from .replay import Parser, Replay, replay
 
@@ -151,31 +151,32 @@ class Auditor:
             if self.cancel is not None:
                 self.cancel.check()
             b = min(a + self.chunk, n)
-            tips = sample_moves(s_start[a:b], s_end[a:b], first_move=first + a)
             mine = a + np.flatnonzero(s_ext[a:b])
-            new = np.flatnonzero(s_ext[tips.move - first])  # a printing stroke's tips are the points it prints
-            seq = self.printed_samples + np.arange(len(new))
-            self.printed_samples += len(new)
-            new_tags = np.column_stack([tips.move[new], s_line[tips.move[new] - first], seq])
-            # The chunk's tips lie on its strokes, between their ends: what it may meet is what
-            # lies within the head's reach of their box, its own printed points among it.
+            made = sample_moves(s_start[mine], s_end[mine], first_move=0)  # the points the printing strokes print
+            seq = self.printed_samples + np.arange(len(made.move))
+            self.printed_samples += len(made.move)
+            new_tags = np.column_stack([first + mine[made.move], s_line[mine[made.move]], seq])
+            # The chunk's nozzle positions lie on its strokes, between their ends: what they may
+            # meet is what lies within the head's reach of their box, their own prints among it.
             lo = np.minimum(s_start[a:b, :2].min(axis=0), s_end[a:b, :2].min(axis=0)) - nozzle.head_reach
             hi = np.maximum(s_start[a:b, :2].max(axis=0), s_end[a:b, :2].max(axis=0)) + nozzle.head_reach
             old_q, old_tags = self.active.within(lo, hi, self.drop_z)
-            q = np.concatenate([old_q, tips.points[new]])
+            q = np.concatenate([old_q, made.points])
             tags = np.concatenate([old_tags, new_tags])
-            printed = Samples(q, tags[:, 0], q, q)  # hit_pairs reads a printed sample's point and stroke only
-            # A tip stays attached to the stroke just before its own when that one printed and ended here.
-            attached = np.where(prev_printed[tips.move - first], tips.move - 1, -1)
-            ti, qi = hit_pairs(nozzle, tips, printed, attached=attached, later_only=True)
-            if len(ti) and self.counts["collision"] < self.limit:
-                # Each stroke's first tip that hits, and the earliest printed point it hits.
-                by_tip = np.lexsort((tags[qi, 2], ti))
-                ti, qi = ti[by_tip], qi[by_tip]
-                one = np.unique(tips.move[ti], return_index=True)[1]
-                for i, j in zip(ti[one][:self.limit], qi[one][:self.limit]):
-                    self._add("collision", int(s_line[tips.move[i] - first]),
-                              f"the nozzle at {np.round(tips.points[i], 3).tolist()} hits material printed by line "
+            printed = Samples(q, tags[:, 0], q, q)  # move_hits reads a printed sample's point and stroke only
+            # A stroke stays attached to the one just before it when that one printed and ended here.
+            stroke = first + np.arange(a, b)
+            attached = np.where(prev_printed[a:b], stroke - 1, -1)
+            si, sk, qi = move_hits(nozzle, s_start[a:b], s_end[a:b], stroke, printed, tags[:, 0], attached=attached)
+            if len(si) and self.counts["collision"] < self.limit:
+                # Each stroke's first position that hits, and the earliest printed point it hits.
+                by_tip = np.lexsort((tags[qi, 2], sk, si))
+                si, sk, qi = si[by_tip], sk[by_tip], qi[by_tip]
+                one = np.unique(si, return_index=True)[1][:self.limit]
+                for i, k, j in zip(si[one], sk[one], qi[one]):
+                    tip = sample_moves(s_start[a + i], s_end[a + i]).points[k]
+                    self._add("collision", int(s_line[a + i]),
+                              f"the nozzle at {np.round(tip, 3).tolist()} hits material printed by line "
                               f"{int(tags[j, 1])} at {np.round(q[j], 3).tolist()}")
             # Support: every printing stroke that does not continue a printing stroke starts
             # on the bed or within ρ of material printed by an earlier stroke.
@@ -185,7 +186,7 @@ class Auditor:
                 for i in starts[~supported][:self.limit - self.counts["floating"]]:
                     self._add("floating", int(s_line[i]), f"printing starts at {np.round(s_start[i], 3).tolist()}, "
                               "neither on the bed nor on printed material")
-            self.active.add(tips.points[new], new_tags)
+            self.active.add(made.points, new_tags)
             self.drop_z = later_floor[b - 1] - max(nozzle.joint_radius, nozzle.strand)
             self.chunks += 1
             if self.chunks % SWEEP == 0:

@@ -76,20 +76,33 @@ static int64_t first_at_least(const double *pts, int64_t lo, int64_t hi, double 
 /* A cell's index along an axis of n cells, from its coordinate in cells (NaN: 0). */
 static int64_t clamp(double v, int64_t n) { return !(v >= 0) ? 0 : (v >= (double)(n - 1) ? n - 1 : (int64_t)v); }
 
-/* Exemptions and time order of the pair (tip i, point j), once its outline test passed. */
-static int counts(const Model *m, const Grid *g, int64_t i, int64_t j, const double *tip, const double *t_start,
-                  const double *t_end, const double *t_time, const int64_t *attached) {
+/* One nozzle position to search: where it is, its move's ends and time, the move whose
+ * strand it is still attached to (NONE for none), and what to report it as. */
+#define NONE INT64_MIN
+typedef struct {
+    const double *p, *start, *end;
+    double time;
+    int64_t attached, id, k;
+} Tip;
+
+typedef struct {
+    int64_t *id, *k, *q;  /* k may be NULL */
+    int64_t cap, found;
+} Out;
+
+/* Exemptions and time order of the pair (tip, point j), once its outline test passed. */
+static int counts(const Model *m, const Grid *g, const Tip *t, int64_t j) {
     const double *q = g->pts + 3 * j;
-    if (m->later_only && !(g->time[j] < t_time[i]))
+    if (m->later_only && !(g->time[j] < t->time))
         return 0;
-    const double *ends[2] = {t_start + 3 * i, t_end + 3 * i};
+    const double *ends[2] = {t->start, t->end};
     for (int e = 0; e < 2; e++) {
         double d0 = q[0] - ends[e][0], d1 = q[1] - ends[e][1], d2 = q[2] - ends[e][2];
         if (!(d0 * d0 + d1 * d1 + d2 * d2 >= m->rho2))
             return 0;
     }
-    if (attached != NULL && attached[i] == g->move[j]) {
-        const double *p = tip + 3 * i, *s = t_start + 3 * i;
+    if (t->attached != NONE && t->attached == g->move[j]) {
+        const double *p = t->p, *s = t->start;
         double d0 = p[0] - s[0], d1 = p[1] - s[1], d2 = p[2] - s[2];
         if (d0 * d0 + d1 * d1 + d2 * d2 < m->rho2)
             return 0;
@@ -185,68 +198,138 @@ static int build_grid(Grid *g, const double *raw, const double *raw_time, const 
     return 0;
 }
 
-/* All (tip, point) pairs where the hot end at the tip hits the point: returns how many
- * there are and writes the first `cap` of them to out_t, out_q (indices into the arrays
- * given), or -1 when memory ran out. */
-int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
-                         const double *tip, const double *t_start, const double *t_end, const double *t_time,
-                         const int64_t *attached, int64_t n_tip,
-                         const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m,
-                         int64_t *out_t, int64_t *out_q, int64_t cap) {
-    Model md = {model_d[0], model_d[1], model_d[2], model_d[3], model_d[4], model_d[5],
-                {model_d[6], model_d[7], model_d[8], model_d[9]}, poly, n_poly, later_only};
-    const Model *mo = &md;
-    double cone_r = md.tip_r + fmax(md.cone_length, 0.0) * md.tan_theta;
-    if (n_tip == 0 || m == 0)
-        return 0;
-    Grid grid;
-    int64_t *perm, *move;
-    double *pts, *time;
-    if (build_grid(&grid, raw, raw_time, raw_move, m, model_d[10], &perm, &pts, &time, &move))
-        return -1;
-    const Grid *g = &grid;
+/* Every printed point the hot end at one position hits, added to `out`. */
+static void search_tip(const Model *mo, const Grid *g, const int64_t *perm, const Tip *t, Out *out) {
     const double slack = 1e-6;  /* mm: the cells and height windows are searched this much wider */
-    int64_t found = 0;
-    for (int64_t i = 0; i < n_tip; i++) {
-        const double *p = tip + 3 * i;
-        for (int part = 0; part < 2; part++) {  /* the cone, then the head */
-            double bx0 = part ? mo->box[0] : -cone_r, by0 = part ? mo->box[1] : -cone_r;
-            double bx1 = part ? mo->box[2] : cone_r, by1 = part ? mo->box[3] : cone_r;
-            double z_lo = p[2] + (part ? mo->cone_length : mo->above) - slack;
-            double z_hi = p[2] + mo->cone_length + slack;
-            int64_t cx0 = clamp(floor((p[0] + bx0 - slack - g->x0) / g->cell), g->nx);
-            int64_t cx1 = clamp(floor((p[0] + bx1 + slack - g->x0) / g->cell), g->nx);
-            int64_t cy0 = clamp(floor((p[1] + by0 - slack - g->y0) / g->cell), g->ny);
-            int64_t cy1 = clamp(floor((p[1] + by1 + slack - g->y0) / g->cell), g->ny);
-            for (int64_t cx = cx0; cx <= cx1; cx++) {
-                for (int64_t cy = cy0; cy <= cy1; cy++) {
-                    int64_t c = cx * g->ny + cy;
-                    int64_t lo = g->start[c], hi = g->start[c + 1];
-                    if (lo == hi || g->top[c] < z_lo)
-                        continue;
-                    for (int64_t j = first_at_least(g->pts, lo, hi, z_lo); j < hi; j++) {
-                        const double *q = g->pts + 3 * j;
-                        if (!part && q[2] > z_hi)
-                            break;
-                        double dz = q[2] - p[2];
-                        double dx = q[0] - p[0], dy = q[1] - p[1];
-                        int hit = part ? (dz > mo->cone_length && under_head(mo, dx, dy))
-                                       : (dz > mo->above && dz <= mo->cone_length
-                                          && hypot(dx, dy) < mo->tip_r + fmax(dz, 0.0) * mo->tan_theta);
-                        if (hit && counts(mo, g, i, j, tip, t_start, t_end, t_time, attached)) {
-                            if (found < cap) {
-                                out_t[found] = i;
-                                out_q[found] = perm[j];
-                            }
-                            found++;
+    const double *p = t->p;
+    double cone_r = mo->tip_r + fmax(mo->cone_length, 0.0) * mo->tan_theta;
+    for (int part = 0; part < 2; part++) {  /* the cone, then the head */
+        double bx0 = part ? mo->box[0] : -cone_r, by0 = part ? mo->box[1] : -cone_r;
+        double bx1 = part ? mo->box[2] : cone_r, by1 = part ? mo->box[3] : cone_r;
+        double z_lo = p[2] + (part ? mo->cone_length : mo->above) - slack;
+        double z_hi = p[2] + mo->cone_length + slack;
+        int64_t cx0 = clamp(floor((p[0] + bx0 - slack - g->x0) / g->cell), g->nx);
+        int64_t cx1 = clamp(floor((p[0] + bx1 + slack - g->x0) / g->cell), g->nx);
+        int64_t cy0 = clamp(floor((p[1] + by0 - slack - g->y0) / g->cell), g->ny);
+        int64_t cy1 = clamp(floor((p[1] + by1 + slack - g->y0) / g->cell), g->ny);
+        for (int64_t cx = cx0; cx <= cx1; cx++) {
+            for (int64_t cy = cy0; cy <= cy1; cy++) {
+                int64_t c = cx * g->ny + cy;
+                int64_t lo = g->start[c], hi = g->start[c + 1];
+                if (lo == hi || g->top[c] < z_lo)
+                    continue;
+                for (int64_t j = first_at_least(g->pts, lo, hi, z_lo); j < hi; j++) {
+                    const double *q = g->pts + 3 * j;
+                    if (!part && q[2] > z_hi)
+                        break;
+                    double dz = q[2] - p[2];
+                    double dx = q[0] - p[0], dy = q[1] - p[1];
+                    int hit = part ? (dz > mo->cone_length && under_head(mo, dx, dy))
+                                   : (dz > mo->above && dz <= mo->cone_length
+                                      && hypot(dx, dy) < mo->tip_r + fmax(dz, 0.0) * mo->tan_theta);
+                    if (hit && counts(mo, g, t, j)) {
+                        if (out->found < out->cap) {
+                            out->id[out->found] = t->id, out->q[out->found] = perm[j];
+                            if (out->k)
+                                out->k[out->found] = t->k;
                         }
+                        out->found++;
                     }
                 }
             }
         }
     }
-    free(perm), free(pts), free(time), free(move), free((void *)g->start), free((void *)g->top);
-    return found;
+}
+
+typedef struct {
+    Model model;
+    Grid grid;
+    int64_t *perm, *move;
+    double *pts, *time;
+} Search;
+
+static int open_search(Search *s, const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
+                       const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m) {
+    Model md = {model_d[0], model_d[1], model_d[2], model_d[3], model_d[4], model_d[5],
+                {model_d[6], model_d[7], model_d[8], model_d[9]}, poly, n_poly, later_only};
+    s->model = md;
+    return build_grid(&s->grid, raw, raw_time, raw_move, m, model_d[10], &s->perm, &s->pts, &s->time, &s->move);
+}
+
+static void close_search(Search *s) {
+    free(s->perm), free(s->pts), free(s->time), free(s->move), free((void *)s->grid.start), free((void *)s->grid.top);
+}
+
+/* All (tip, point) pairs where the hot end at a given tip hits a point: returns how many
+ * there are and writes the first `cap` of them to out_t, out_q (indices into the arrays
+ * given), or -1 when memory ran out. `attached` may be NULL. */
+int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
+                         const double *tip, const double *t_start, const double *t_end, const double *t_time,
+                         const int64_t *attached, int64_t n_tip,
+                         const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m,
+                         int64_t *out_t, int64_t *out_q, int64_t cap) {
+    if (n_tip == 0 || m == 0)
+        return 0;
+    Search s;
+    if (open_search(&s, model_d, poly, n_poly, later_only, raw, raw_time, raw_move, m))
+        return -1;
+    Out out = {out_t, NULL, out_q, cap, 0};
+    for (int64_t i = 0; i < n_tip; i++) {
+        Tip t = {tip + 3 * i, t_start + 3 * i, t_end + 3 * i, t_time[i], attached ? attached[i] : NONE, i, 0};
+        search_tip(&s.model, &s.grid, s.perm, &t, &out);
+    }
+    close_search(&s);
+    return out.found;
+}
+
+/* The same search for whole moves, sampled here as nozzle.sample_moves samples them (every
+ * `step` mm or less, both ends included) and thinned as nozzle._lowest_on_verticals thins
+ * them: of a vertical move, only the lowest position within ρ of its start and the lowest
+ * beyond. Writes (move, sample, point) triples; `attached` may be NULL. */
+int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
+                         const double *m_start, const double *m_end, const double *m_time, const int64_t *attached,
+                         int64_t n_move, double step,
+                         const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m,
+                         int64_t *out_s, int64_t *out_k, int64_t *out_q, int64_t cap) {
+    if (n_move == 0 || m == 0)
+        return 0;
+    Search s;
+    if (open_search(&s, model_d, poly, n_poly, later_only, raw, raw_time, raw_move, m))
+        return -1;
+    Out out = {out_s, out_k, out_q, cap, 0};
+    for (int64_t i = 0; i < n_move; i++) {
+        const double *a = m_start + 3 * i, *b = m_end + 3 * i;
+        double d[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+        double length = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+        double steps = ceil(length / step - 1e-9);
+        int64_t count = (steps > 1.0 ? (int64_t)steps : 1) + 1;
+        int vertical = hypot(d[0], d[1]) < 1e-9;
+        double p[3], low[2][3];
+        int64_t low_k[2] = {-1, -1};
+        Tip t = {p, a, b, m_time[i], attached ? attached[i] : NONE, i, 0};
+        for (int64_t k = 0; k < count; k++) {
+            double f = (double)k / (double)(count - 1);
+            for (int c = 0; c < 3; c++)
+                p[c] = a[c] + f * d[c];
+            if (!vertical) {
+                t.k = k;
+                search_tip(&s.model, &s.grid, s.perm, &t, &out);
+                continue;
+            }
+            double e0 = p[0] - a[0], e1 = p[1] - a[1], e2 = p[2] - a[2];
+            int near = e0 * e0 + e1 * e1 + e2 * e2 < s.model.rho2;
+            if (low_k[near] < 0 || p[2] < low[near][2])
+                low_k[near] = k, memcpy(low[near], p, sizeof p);
+        }
+        for (int g = 0; g < 2 && vertical; g++) {
+            if (low_k[g] >= 0) {
+                Tip lowest = {low[g], a, b, m_time[i], attached ? attached[i] : NONE, i, low_k[g]};
+                search_tip(&s.model, &s.grid, s.perm, &lowest, &out);
+            }
+        }
+    }
+    close_search(&s);
+    return out.found;
 }
 
 /* Which starts have a point of an earlier time within `radius` (distance at most radius):

@@ -19,7 +19,7 @@ import os
 
 import numpy as np
 
-__all__ = ["available", "search", "supported"]
+__all__ = ["available", "move_hits", "search", "supported"]
 
 CELL = float(os.environ.get("CELLF", "1.0"))
 
@@ -38,6 +38,9 @@ def _load():
     lib.arxeld_hit_pairs.restype = lib.arxeld_supported.restype = i64
     lib.arxeld_hit_pairs.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, _F64, ptr, i64, _F64, _F64, _I64, i64,
                                      _I64, _I64, i64]
+    lib.arxeld_move_hits.restype = i64
+    lib.arxeld_move_hits.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, ptr, i64, ctypes.c_double, _F64, _F64,
+                                     _I64, i64, _I64, _I64, _I64, i64]
     lib.arxeld_supported.argtypes = [_F64, _F64, i64, _F64, _F64, i64, ctypes.c_double,
                                      np.ctypeslib.ndpointer(np.uint8, flags="C_CONTIGUOUS")]
     return lib
@@ -69,29 +72,54 @@ def supported(starts: np.ndarray, s_time: np.ndarray, points: np.ndarray, p_time
     return out.astype(bool)
 
 
+def _model(nozzle, above: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """The nozzle's numbers as the C search reads them, its head polygon and corner count."""
+    model = _f64([nozzle.tip_radius + nozzle.strand, nozzle.tan_theta, nozzle.cone_length, above,
+                  nozzle.joint_radius ** 2, nozzle.reach, *nozzle.bounds(None), max(CELL * nozzle.reach, 0.1)])
+    n_poly = len(nozzle.head) if len(nozzle.head) >= 3 else 0
+    poly = _f64(np.asarray(nozzle.head, dtype=np.float64).reshape(-1) if n_poly else np.zeros(2))
+    return model, poly, n_poly
+
+
+def _collect(call, columns: int, cap: int) -> list[np.ndarray]:
+    """Run a search that writes ``columns`` index arrays of at most ``cap`` rows and says how
+    many it found: again with room for all of them when they did not fit."""
+    while True:
+        out = [np.empty(cap, np.int64) for _ in range(columns)]
+        found = call(*out, cap)
+        if found < 0:
+            raise MemoryError("the collision search ran out of memory")
+        if found <= cap:
+            return [o[:found] for o in out]
+        cap = found
+
+
 def search(nozzle, above: float, tips: np.ndarray, t_start: np.ndarray, t_end: np.ndarray, t_time: np.ndarray,
            attached: np.ndarray | None, points: np.ndarray, p_time: np.ndarray, p_move: np.ndarray,
            later_only: bool) -> tuple[np.ndarray, np.ndarray]:
     """The (tip, point) index pairs where the hot end at ``tips[i]`` hits ``points[j]`` under
     ``nozzle.hit_pairs``'s rule (``above``: the height over the tip from which a strand
-    touches it): with ``later_only``, only points whose time is below the
-    tip's; never points within ρ of the tip's move's ends, nor, while the tip is within ρ of
-    its move's start, the points of move ``attached[i]``."""
-    model = _f64([nozzle.tip_radius + nozzle.strand, nozzle.tan_theta, nozzle.cone_length, above,
-                 nozzle.joint_radius ** 2, nozzle.reach, *nozzle.bounds(None), max(CELL * nozzle.reach, 0.1)])
-    n_poly = len(nozzle.head) if len(nozzle.head) >= 3 else 0
-    poly = _f64(np.asarray(nozzle.head, dtype=np.float64).reshape(-1) if n_poly else np.zeros(2))
-    tips, t_start, t_end, t_time = _f64(tips), _f64(t_start), _f64(t_end), _f64(t_time)
-    points, p_time, p_move = _f64(points), _f64(p_time), _i64(p_move)
+    touches it): with ``later_only``, only points whose time is below the tip's; never
+    points within ρ of the tip's move's ends, nor, while the tip is within ρ of its move's
+    start, the points of move ``attached[i]``."""
+    model, poly, n_poly = _model(nozzle, above)
     att = _i64(attached) if attached is not None else None
-    cap = max(1024, len(tips))
-    while True:
-        out_t, out_q = np.empty(cap, np.int64), np.empty(cap, np.int64)
-        found = _lib.arxeld_hit_pairs(model, poly, n_poly, int(later_only), tips, t_start, t_end, t_time,
-                    att.ctypes.data if att is not None else None, len(tips),
-                    points, p_time, p_move, len(points), out_t, out_q, cap)
-        if found < 0:
-            raise MemoryError("the collision search ran out of memory")
-        if found <= cap:
-            return out_t[:found], out_q[:found]
-        cap = found
+    args = (model, poly, n_poly, int(later_only), _f64(tips), _f64(t_start), _f64(t_end), _f64(t_time),
+            att.ctypes.data if att is not None else None, len(tips), _f64(points), _f64(p_time), _i64(p_move),
+            len(points))
+    ti, qi = _collect(lambda *out: _lib.arxeld_hit_pairs(*args, *out), 2, max(1024, len(tips)))
+    return ti, qi
+
+
+def move_hits(nozzle, above: float, starts: np.ndarray, ends: np.ndarray, time: np.ndarray,
+              attached: np.ndarray | None, step: float, points: np.ndarray, p_time: np.ndarray,
+              p_move: np.ndarray, later_only: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``search`` for whole moves, sampled and thinned in C as ``nozzle.move_hits`` says:
+    (move, sample, point) index triples."""
+    model, poly, n_poly = _model(nozzle, above)
+    att = _i64(attached) if attached is not None else None
+    args = (model, poly, n_poly, int(later_only), _f64(starts), _f64(ends), _f64(time),
+            att.ctypes.data if att is not None else None, len(starts), float(step), _f64(points), _f64(p_time),
+            _i64(p_move), len(points))
+    mi, ki, qi = _collect(lambda *out: _lib.arxeld_move_hits(*args, *out), 3, max(1024, len(starts)))
+    return mi, ki, qi

@@ -294,6 +294,26 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
     return ti, qi
 
 
+def move_hits(nozzle: Nozzle, starts: np.ndarray, ends: np.ndarray, time: np.ndarray, printed: Samples,
+              printed_time: np.ndarray, attached: np.ndarray | None = None, later_only: bool = True,
+              compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``hit_pairs`` for the moves ``starts[i] -> ends[i]``, sampled by ``sample_moves``:
+    (move, sample, printed point) index triples, sample ``k`` of move ``i`` being
+    ``sample_moves`` position ``k`` along it. ``time[i]`` is move ``i``'s time against
+    ``printed_time`` (with ``later_only``, a move meets only points of an earlier time), and
+    ``attached[i]`` the printed move whose strand it leaves (or -1). Compiled, the samples are
+    never made: the C search walks each move's positions itself."""
+    if compiled and kernel.available():
+        return kernel.move_hits(nozzle, EPS_Z - nozzle.strand, starts, ends, time, attached, STEP_MM,
+                                printed.points, printed_time, printed.move, later_only)
+    tips = sample_moves(starts, ends)
+    ti, qi = hit_pairs(nozzle, tips, printed, attached=None if attached is None else attached[tips.move],
+                       later_only=later_only, order=(np.asarray(time, np.float64)[tips.move], printed_time),
+                       compiled=False)
+    move = tips.move[ti]
+    return move, ti - np.searchsorted(tips.move, move), qi
+
+
 def supported_starts(starts: np.ndarray, s_time: np.ndarray, points: np.ndarray, p_time: np.ndarray,
                      radius: float, compiled: bool = True) -> np.ndarray:
     """Whether each start (k, 3) has a printed point of an earlier time at most ``radius``
