@@ -903,6 +903,38 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     assert len(every[0]) > len(later[0]) > len(held[0])
 
 
+@pytest.mark.parametrize("name", ["anycubic-kossel", "needle"])
+def test_the_compiled_search_skips_no_cell_at_the_edges_of_the_heads_reach(name):
+    """One post, and nozzle positions on a fine grid around it, low enough that only the
+    head reaches its top and high enough for the cone: the compiled search skips a position
+    by the highest point its cells' window holds, so a window one cell short loses exactly
+    the pairs at the edges of the head's footprint and of the cone. It finds the numpy
+    search's pairs, and some at each edge."""
+    from arxeld.geometry import kernel
+    from arxeld.geometry.nozzle import Nozzle, Samples, hit_pairs
+
+    assert kernel.available(), "the compiled search was not built (pip install -e .)"
+    nozzle = Nozzle.from_profile(load_profile(name))
+    top = nozzle.cone_length + 6
+    post = np.column_stack([np.zeros(41), np.zeros(41), np.linspace(0, top, 41)])
+    g = np.arange(-26, 26, 0.37)
+    x, y = np.meshgrid(g, g)
+    far = np.full((x.size * 2, 3), 1e4)
+    tips = np.vstack([np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)]) for z in (0.5, top - 1)])
+    printed = Samples(post, np.zeros(len(post), int), post, post)
+    got, want = (hit_pairs(nozzle, Samples(tips, np.arange(len(tips)), far, far), printed, compiled=c)
+                 for c in (True, False))
+    assert np.array_equal(np.sort(got[0] * len(post) + got[1]), np.sort(want[0] * len(post) + want[1]))
+    hit = tips[np.unique(want[0])]
+    low = hit[hit[:, 2] == 0.5]
+    x0, y0, x1, y1 = nozzle.bounds(None)
+    # The head's footprint is hit from both sides in both directions, out to its edges (within
+    # a grid step), and the cone from the post's top.
+    assert -low[:, 0].max() < x0 + 0.6 and -low[:, 0].min() > x1 - 0.6
+    assert -low[:, 1].max() < y0 + 0.6 and -low[:, 1].min() > y1 - 0.6
+    assert (hit[:, 2] == top - 1).sum() > 10
+
+
 def test_the_budget_swaps_the_heaviest_lighter_shape_in_seeded_order_and_stops_at_the_limit():
     """``budget.fit`` alone, on stand-ins for the grid, the solver's fitter and the material:
     each swap takes the heaviest shape lighter than the current one that the fitter allows

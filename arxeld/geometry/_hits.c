@@ -198,16 +198,32 @@ static int build_grid(Grid *g, const double *raw, const double *raw_time, const 
     return 0;
 }
 
+typedef struct {
+    Model model;
+    Grid grid;
+    int64_t *perm, *move;
+    double *pts, *time;
+    double *reach_top[2];  /* window_top for the cone's box and for the head's */
+} Search;
+
+static double cone_radius(const Model *mo) { return mo->tip_r + fmax(mo->cone_length, 0.0) * mo->tan_theta; }
+
 /* Every printed point the hot end at one position hits, added to `out`. */
-static void search_tip(const Model *mo, const Grid *g, const int64_t *perm, const Tip *t, Out *out) {
+static void search_tip(const Search *s, const Tip *t, Out *out) {
+    const Model *mo = &s->model;
+    const Grid *g = &s->grid;
+    const int64_t *perm = s->perm;
     const double slack = 1e-6;  /* mm: the cells and height windows are searched this much wider */
     const double *p = t->p;
-    double cone_r = mo->tip_r + fmax(mo->cone_length, 0.0) * mo->tan_theta;
+    double cone_r = cone_radius(mo);
+    int64_t at = clamp(floor((p[0] - g->x0) / g->cell), g->nx) * g->ny + clamp(floor((p[1] - g->y0) / g->cell), g->ny);
     for (int part = 0; part < 2; part++) {  /* the cone, then the head */
         double bx0 = part ? mo->box[0] : -cone_r, by0 = part ? mo->box[1] : -cone_r;
         double bx1 = part ? mo->box[2] : cone_r, by1 = part ? mo->box[3] : cone_r;
         double z_lo = p[2] + (part ? mo->cone_length : mo->above) - slack;
         double z_hi = p[2] + mo->cone_length + slack;
+        if (s->reach_top[part][at] < z_lo)
+            continue;
         int64_t cx0 = clamp(floor((p[0] + bx0 - slack - g->x0) / g->cell), g->nx);
         int64_t cx1 = clamp(floor((p[0] + bx1 + slack - g->x0) / g->cell), g->nx);
         int64_t cy0 = clamp(floor((p[1] + by0 - slack - g->y0) / g->cell), g->ny);
@@ -241,23 +257,59 @@ static void search_tip(const Model *mo, const Grid *g, const int64_t *perm, cons
     }
 }
 
-typedef struct {
-    Model model;
-    Grid grid;
-    int64_t *perm, *move;
-    double *pts, *time;
-} Search;
+/* Per cell, the highest point in any cell that a position in it may search with the box
+ * x0 .. x1, y0 .. y1 around it (mm): a position whose part of the hot end cannot reach that
+ * high skips the part with one look instead of one per cell. NULL when memory ran out. */
+static double *window_top(const Grid *g, double x0, double y0, double x1, double y1) {
+    /* A search from cell c meets cells c + floor(x0 / cell) - 1 .. c + floor(x1 / cell) + 1, and
+     * one more each side for the slack and the rounding of the box's ends. */
+    int64_t ox0 = (int64_t)floor(x0 / g->cell) - 2, ox1 = (int64_t)floor(x1 / g->cell) + 2;
+    int64_t oy0 = (int64_t)floor(y0 / g->cell) - 2, oy1 = (int64_t)floor(y1 / g->cell) + 2;
+    int64_t nx = g->nx, ny = g->ny;
+    double *along_y = malloc((size_t)(nx * ny) * sizeof(double)), *out = malloc((size_t)(nx * ny) * sizeof(double));
+    if (!along_y || !out) {
+        free(along_y), free(out);
+        return NULL;
+    }
+    for (int64_t cx = 0; cx < nx; cx++)
+        for (int64_t cy = 0; cy < ny; cy++) {
+            double top = -INFINITY;
+            for (int64_t y = cy + oy0 < 0 ? 0 : cy + oy0; y <= cy + oy1 && y < ny; y++)
+                top = fmax(top, g->top[cx * ny + y]);
+            along_y[cx * ny + cy] = top;
+        }
+    for (int64_t cx = 0; cx < nx; cx++)
+        for (int64_t cy = 0; cy < ny; cy++) {
+            double top = -INFINITY;
+            for (int64_t x = cx + ox0 < 0 ? 0 : cx + ox0; x <= cx + ox1 && x < nx; x++)
+                top = fmax(top, along_y[x * ny + cy]);
+            out[cx * ny + cy] = top;
+        }
+    free(along_y);
+    return out;
+}
+
+static void close_search(Search *s) {
+    free(s->perm), free(s->pts), free(s->time), free(s->move), free((void *)s->grid.start), free((void *)s->grid.top);
+    free(s->reach_top[0]), free(s->reach_top[1]);
+}
 
 static int open_search(Search *s, const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
                        const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m) {
     Model md = {model_d[0], model_d[1], model_d[2], model_d[3], model_d[4], model_d[5],
                 {model_d[6], model_d[7], model_d[8], model_d[9]}, poly, n_poly, later_only};
     s->model = md;
-    return build_grid(&s->grid, raw, raw_time, raw_move, m, model_d[10], &s->perm, &s->pts, &s->time, &s->move);
-}
-
-static void close_search(Search *s) {
-    free(s->perm), free(s->pts), free(s->time), free(s->move), free((void *)s->grid.start), free((void *)s->grid.top);
+    s->reach_top[0] = s->reach_top[1] = NULL;
+    if (build_grid(&s->grid, raw, raw_time, raw_move, m, model_d[10], &s->perm, &s->pts, &s->time, &s->move))
+        return -1;
+    double r = cone_radius(&md);
+    s->reach_top[0] = window_top(&s->grid, -r, -r, r, r);
+    s->reach_top[1] = window_top(&s->grid, md.box[0], md.box[1], md.box[2], md.box[3]);
+    if (!s->reach_top[0] || !s->reach_top[1]) {
+        close_search(s);
+        return -1;
+    }
+    return 0;
 }
 
 /* All (tip, point) pairs where the hot end at a given tip hits a point: returns how many
@@ -276,7 +328,7 @@ int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_po
     Out out = {out_t, NULL, out_q, cap, 0};
     for (int64_t i = 0; i < n_tip; i++) {
         Tip t = {tip + 3 * i, t_start + 3 * i, t_end + 3 * i, t_time[i], attached ? attached[i] : NONE, i, 0};
-        search_tip(&s.model, &s.grid, s.perm, &t, &out);
+        search_tip(&s, &t, &out);
     }
     close_search(&s);
     return out.found;
@@ -313,7 +365,7 @@ int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_po
                 p[c] = a[c] + f * d[c];
             if (!vertical) {
                 t.k = k;
-                search_tip(&s.model, &s.grid, s.perm, &t, &out);
+                search_tip(&s, &t, &out);
                 continue;
             }
             double e0 = p[0] - a[0], e1 = p[1] - a[1], e2 = p[2] - a[2];
@@ -324,7 +376,7 @@ int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_po
         for (int g = 0; g < 2 && vertical; g++) {
             if (low_k[g] >= 0) {
                 Tip lowest = {low[g], a, b, m_time[i], attached ? attached[i] : NONE, i, low_k[g]};
-                search_tip(&s.model, &s.grid, s.perm, &lowest, &out);
+                search_tip(&s, &lowest, &out);
             }
         }
     }
