@@ -917,6 +917,8 @@ def test_the_compiled_search_skips_no_cell_at_the_edges_of_the_heads_reach(name)
     nozzle = Nozzle.from_profile(load_profile(name))
     top = nozzle.cone_length + 6
     post = np.column_stack([np.zeros(41), np.zeros(41), np.linspace(0, top, 41)])
+    # Four low points far out put the post inside the cells, not at their edge.
+    post = np.vstack([post, [[-41.3, -40.9, 0], [41.1, -40.7, 0], [-40.8, 40.6, 0], [40.5, 41.2, 0]]])
     g = np.arange(-26, 26, 0.37)
     x, y = np.meshgrid(g, g)
     far = np.full((x.size * 2, 3), 1e4)
