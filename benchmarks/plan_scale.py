@@ -9,7 +9,7 @@ ratios (issue 16's goals: at most 2 and 1.5). A stage's peak is the kernel's pea
 memory (VmHWM) while it runs, started again from the resident memory as each step begins
 (``/proc/self/clear_refs``, Linux), so that the stage holding the plan's peak is the one shown
 highest; "load" is the interpreter, the imports and the job before the first stage.
-Usage: python benchmarks/plan_scale.py [--sizes 1e4 1e5 1e6] [--no-gcode | --ratio]
+Usage: python benchmarks/plan_scale.py [--sizes 1e4 1e5 1e6] [--no-gcode | --ratio] [--cpu N]
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ print(json.dumps({"leaves": report["arxels"]["leaves"], "total_s": total,
 """
 
 
-def run(scale: float, work: Path, gcode: bool = True) -> dict:
+def run(scale: float, work: Path, gcode: bool = True, cpu: int = 0) -> dict:
     profile = yaml.safe_load((ROOT / "profiles" / "generic-marlin-delta.yaml").read_text())
     profile["machine"] = {"kind": "delta", "build_radius_mm": 100000.0, "build_height_mm": 100000.0}
     (work / "big.yaml").write_text(yaml.safe_dump(profile))
@@ -74,7 +74,7 @@ def run(scale: float, work: Path, gcode: bool = True) -> dict:
     job.write_text(yaml.safe_dump({"mesh": str(MESH), "units": "m", "scale": scale, "resolution": 8,
                                    "profile": "big.yaml", "output": {"grid_json": True, "obj": False, "gcode": gcode}}))
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    cmd = ["taskset", "-c", "0"] if subprocess.run(["which", "taskset"], capture_output=True).returncode == 0 else []
+    cmd = ["taskset", "-c", str(cpu)] if subprocess.run(["which", "taskset"], capture_output=True).returncode == 0 else []
     res = subprocess.run(cmd + [sys.executable, "-c", CHILD, str(job), str(work / f"out-{scale:g}")],
                          capture_output=True, text=True, env=env)
     if res.returncode != 0:
@@ -87,16 +87,17 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", type=float, default=[1e4, 1e5, 1e6])
     ap.add_argument("--no-gcode", action="store_true", help="stop before writing and auditing G-code")
     ap.add_argument("--ratio", action="store_true", help="plan each size without G-code too, and print the ratios")
+    ap.add_argument("--cpu", type=int, default=0, help="the core each plan is pinned to")
     args = ap.parse_args()
     per_scale3 = 30.0  # calibrated below
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        probe = run(10.0, work, gcode=False)  # only counts arxels
+        probe = run(10.0, work, gcode=False, cpu=args.cpu)  # only counts arxels
         per_scale3 = probe["leaves"] / 1000.0
         rows = []
         for target in args.sizes:
             scale = (target / per_scale3) ** (1 / 3)
-            r = run(scale, work, gcode=not args.no_gcode)
+            r = run(scale, work, gcode=not args.no_gcode, cpu=args.cpu)
             rows.append(r)
             print(f"{r['leaves']:>9,} arxels  {r['total_s']:7.1f} s  peak {r['peak_rss_mb']:7.0f} MB  "
                   f"fidelity {r['fidelity']:.3f}" + (f"  audit {r['audit']['collisions']}/{r['audit']['floating']}/"
@@ -104,7 +105,7 @@ def main() -> None:
             print("    seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in r["seconds"].items()))
             print("    peak MB during: " + ", ".join(f"{k} {v:.0f}" for k, v in r["peak_rss_mb_by_stage"].items()))
             if args.ratio:
-                bare = run(scale, work, gcode=False)
+                bare = run(scale, work, gcode=False, cpu=args.cpu)
                 print("    without G-code, peak MB during: " + ", ".join(
                     f"{k} {v:.0f}" for k, v in bare["peak_rss_mb_by_stage"].items()))
                 print(f"    without G-code {bare['total_s']:.1f} s, peak {bare['peak_rss_mb']:.0f} MB: with it "

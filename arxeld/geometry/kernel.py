@@ -1,8 +1,8 @@
 """The compiled collision search (``_hits.c``), loaded with ctypes.
 
-``nozzle.hit_pairs`` uses it when it was built (``pip install`` compiles it; a machine
-without a C compiler still installs, and then searches with numpy and k-d trees, about ten
-times slower on a planned G-code). Both searches apply the one rule of ``nozzle.py``;
+``nozzle.hit_pairs`` and ``nozzle.move_hits`` use it when it was built (``pip install``
+compiles it; a machine without a C compiler still installs, and then searches with numpy
+and k-d trees, several times slower: README, "Libraries and why"). Both searches apply the one rule of ``nozzle.py``;
 ``ARXELD_KERNEL=0`` in the environment makes every search use numpy, which is how the
 tests and the benchmarks compare them.
 
@@ -21,7 +21,7 @@ import numpy as np
 
 __all__ = ["available", "move_hits", "search", "supported"]
 
-CELL = float(os.environ.get("CELLF", "1.0"))
+CELL = 1.0  # cell side over the cone's reach (measured on a planned G-code: 0.5 to 1.5 alike, within noise)
 
 _F64 = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
 _I64 = np.ctypeslib.ndpointer(np.int64, flags="C_CONTIGUOUS")
