@@ -44,8 +44,19 @@ typedef struct {
     double x0, y0, cell;
 } Grid;
 
+/* hypot(x, y) < r, as numpy's np.hypot decides it, but with hypot called only where the
+ * squares are too close to r² to tell (hypot is a tenth of a plan's time otherwise). */
+static int within(double x, double y, double r) {
+    double d2 = x * x + y * y, r2 = r * r;
+    if (d2 < r2 * (1 - 1e-12))
+        return 1;
+    if (d2 > r2 * (1 + 1e-12))
+        return 0;
+    return hypot(x, y) < r;
+}
+
 static int under_head(const Model *m, double x, double y) {
-    if (hypot(x, y) < m->reach)
+    if (within(x, y, m->reach))
         return 1;
     int cross = 0;
     for (int64_t k = 0; k < m->n_poly; k++) {
@@ -242,7 +253,7 @@ static void search_tip(const Search *s, const Tip *t, Out *out) {
                     double dx = q[0] - p[0], dy = q[1] - p[1];
                     int hit = part ? (dz > mo->cone_length && under_head(mo, dx, dy))
                                    : (dz > mo->above && dz <= mo->cone_length
-                                      && hypot(dx, dy) < mo->tip_r + fmax(dz, 0.0) * mo->tan_theta);
+                                      && within(dx, dy, mo->tip_r + (dz > 0.0 ? dz : 0.0) * mo->tan_theta));
                     if (hit && counts(mo, g, t, j)) {
                         if (out->found < out->cap) {
                             out->id[out->found] = t->id, out->q[out->found] = perm[j];
@@ -275,14 +286,14 @@ static double *window_top(const Grid *g, double x0, double y0, double x1, double
         for (int64_t cy = 0; cy < ny; cy++) {
             double top = -INFINITY;
             for (int64_t y = cy + oy0 < 0 ? 0 : cy + oy0; y <= cy + oy1 && y < ny; y++)
-                top = fmax(top, g->top[cx * ny + y]);
+                top = g->top[cx * ny + y] > top ? g->top[cx * ny + y] : top;
             along_y[cx * ny + cy] = top;
         }
     for (int64_t cx = 0; cx < nx; cx++)
         for (int64_t cy = 0; cy < ny; cy++) {
             double top = -INFINITY;
             for (int64_t x = cx + ox0 < 0 ? 0 : cx + ox0; x <= cx + ox1 && x < nx; x++)
-                top = fmax(top, along_y[x * ny + cy]);
+                top = along_y[x * ny + cy] > top ? along_y[x * ny + cy] : top;
             out[cx * ny + cy] = top;
         }
     free(along_y);
