@@ -101,11 +101,9 @@ typedef struct {
     int64_t cap, found;
 } Out;
 
-/* Exemptions and time order of the pair (tip, point j), once its outline test passed. */
+/* The exemptions of the pair (tip, point j), once its time and outline tests passed. */
 static int counts(const Model *m, const Grid *g, const Tip *t, int64_t j) {
     const double *q = g->pts + 3 * j;
-    if (m->later_only && !(g->time[j] < t->time))
-        return 0;
     const double *ends[2] = {t->start, t->end};
     for (int e = 0; e < 2; e++) {
         double d0 = q[0] - ends[e][0], d1 = q[1] - ends[e][1], d2 = q[2] - ends[e][2];
@@ -249,6 +247,8 @@ static void search_tip(const Search *s, const Tip *t, Out *out) {
                     const double *q = g->pts + 3 * j;
                     if (!part && q[2] > z_hi)
                         break;
+                    if (mo->later_only && !(g->time[j] < t->time))
+                        continue;  /* printed later: first, as it is the cheapest test */
                     double dz = q[2] - p[2];
                     double dx = q[0] - p[0], dy = q[1] - p[1];
                     int hit = part ? (dz > mo->cone_length && under_head(mo, dx, dy))
