@@ -896,6 +896,14 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
         got = move_hits(nozzle, start, end, time, printed, order[1], **kwargs)
         key = [np.sort((m * 10_000 + k) * len(printed.points) + q) for m, k, q in (got, want)]
         assert len(want[0]) > 10_000 and np.array_equal(*key)
+    # The support rule: starts on and off the printed moves, of earlier and later times.
+    from arxeld.geometry.nozzle import supported_starts
+
+    probe = np.vstack([start, rng.uniform([-12, -12, 0], [12, 12, 6], (200, 3))])
+    probe_time = np.concatenate([time, rng.uniform(0, 60, 200)])
+    want, got = (supported_starts(probe, probe_time, printed.points, order[1], nozzle.joint_radius - 1e-9,
+                                  compiled=c) for c in (False, True))
+    assert np.array_equal(got, want) and 50 < want.sum() < len(want) - 50
     # Each rule decides pairs here: without it the numpy search finds more.
     every = hit_pairs(nozzle, tips, printed, compiled=False)
     later = hit_pairs(nozzle, tips, printed, later_only=True, compiled=False)

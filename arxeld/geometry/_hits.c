@@ -1,4 +1,5 @@
-/* The hot-end collision search of arxeld.geometry.nozzle.hit_pairs, compiled.
+/* The hot-end collision search of arxeld.geometry.nozzle (hit_pairs, move_hits and the
+ * support rule of supported_starts), compiled.
  *
  * Why C: the search is a loop over nozzle positions, each meeting the few printed points
  * in its reach. numpy and a k-d tree do it in about 3 µs a position, most of it spent

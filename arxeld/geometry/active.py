@@ -55,8 +55,9 @@ class ActiveSet:
         return pts, tags
 
     def within(self, lo: np.ndarray, hi: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
-        """The points above ``floor`` inside the box ``lo`` .. ``hi`` (xy, bounds included), and
-        their tags."""
+        """The points above ``floor`` in the cells that the box ``lo`` .. ``hi`` (xy) meets, and
+        their tags: all that lie in the box, and some around it (the searches that read them
+        are exact for any point; cutting them to the box costs more than searching them)."""
         c0, c1 = self._key(lo), self._key(hi)
         if (c1 - c0 + 1).prod() > len(self.cells):  # a box wider than the set: visit what is there
             ats = [at for at in self.cells if c0[0] <= at[0] <= c1[0] and c0[1] <= at[1] <= c1[1]]
@@ -66,9 +67,7 @@ class ActiveSet:
         found = [self._merged(at, floor) for at in ats]
         if not found:
             return np.zeros((0, 3)), np.zeros((0, self.tags), np.int64)
-        pts, tags = np.concatenate([p for p, _ in found]), np.concatenate([t for _, t in found])
-        inside = np.all((pts[:, :2] >= lo) & (pts[:, :2] <= hi), axis=1)
-        return pts[inside], tags[inside]
+        return np.concatenate([p for p, _ in found]), np.concatenate([t for _, t in found])
 
     def drop_below(self, floor: float) -> None:
         """Drop, from every cell, the points at or below ``floor``."""
