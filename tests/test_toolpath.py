@@ -430,8 +430,21 @@ def test_the_audit_lists_at_most_limit_findings_of_a_kind_and_counts_as_many():
         assert [f.line for f in findings] == [7, 10, 13, 16][:limit] and auditor.counts["floating"] == limit
 
 
+@pytest.fixture(params=["compiled", "numpy"])
+def search(request, monkeypatch):
+    """The seeded-fault audits run with the compiled search and with numpy's, as on a machine where
+    the C file could not be built."""
+    from arxeld.geometry import kernel
+
+    if request.param == "numpy":
+        monkeypatch.setattr(kernel, "_lib", None)
+    else:
+        assert kernel.available(), "the compiled search was not built (pip install -e .)"
+    return request.param
+
+
 @pytest.mark.parametrize("kind", sorted(SEEDED))
-def test_audit_catches_a_seeded_fault_with_its_line(kind):
+def test_audit_catches_a_seeded_fault_with_its_line(kind, search):
     text, line = SEEDED[kind]
     profile = load_profile(PROFILE)
     _, findings = audit(text, profile)
@@ -446,7 +459,7 @@ def test_audit_catches_a_seeded_fault_with_its_line(kind):
         assert not rep.collisions and not rep.unsupported
 
 
-def test_audit_catches_a_fault_seeded_into_a_planned_gcode(box):
+def test_audit_catches_a_fault_seeded_into_a_planned_gcode(box, search):
     """A planned file is clean; one inserted travel under the finished print is caught at its line."""
     profile = box["profile"]
     lines = box["gcode"].splitlines()
