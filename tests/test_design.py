@@ -911,6 +911,31 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     assert len(every[0]) > len(later[0]) > len(held[0])
 
 
+def test_both_searches_decide_a_point_at_a_threshold_by_the_exact_test():
+    """A point whose height over the tip is just past ``above`` (the strand's reach below
+    the tip), a cone slice's edge or L, where ``q > p + lift`` and ``q - p > lift`` round
+    differently: both searches count it as the rule says (a reviewer's case: numpy's
+    windows used to drop it)."""
+    from arxeld.geometry.nozzle import EPS_Z, Nozzle, Samples, hit_pairs
+
+    nozzle = Nozzle(tip_radius=0.5, tan_theta=0.5, cone_length=5.0, joint_radius=0.0, strand=0.2)
+    above = EPS_Z - nozzle.strand
+    rng = np.random.default_rng(1)
+    checked = 0
+    for lift, dx in ((above, 0.1), (nozzle.cone_length, 3.0)):
+        for p in rng.uniform(0, 10, 4000):
+            q = p + lift
+            if not q - p > lift:  # q is p + lift rounded: not above it, yet q - p rounds above lift
+                continue
+            tips, points = (Samples(np.array([xyz]), np.zeros(1, int), np.full((1, 3), 1e4), np.full((1, 3), 1e4))
+                            for xyz in ([0.0, 0.0, p], [dx, 0.0, q]))
+            for compiled in (True, False):
+                assert len(hit_pairs(nozzle, tips, points, compiled=compiled)[0]) == 1, (lift, p, compiled)
+            checked += 1
+            break
+    assert checked == 2
+
+
 @pytest.mark.parametrize("name", ["anycubic-kossel", "needle"])
 def test_the_compiled_search_skips_no_cell_at_the_edges_of_the_heads_reach(name):
     """One post, and nozzle positions on a fine grid around it, low enough that only the

@@ -459,6 +459,23 @@ def test_audit_catches_a_seeded_fault_with_its_line(kind, search):
         assert not rep.collisions and not rep.unsupported
 
 
+def test_a_move_to_the_far_end_of_the_number_line_is_a_finding_not_a_hang(search):
+    """A hostile file's move 10^15 mm away (G-code has no exponents, so a long digit string)
+    is outside the build volume and is reported so, within seconds and little memory: the
+    move is sampled at most ``MAX_STEPS`` times, and the search's cells stay bounded when
+    the points lie along one line (found by a reviewer: the C search looped 4·10^12 times,
+    and numpy allocated without end)."""
+    import time
+
+    far = "1" + "0" * 15
+    text = HEAD + f"G0 X0 Y0 Z0.2\nG1 X10 Y0 Z0.2 E1 F600\nG1 X{far} Y0 Z0.2 E2\nG1 X10 Y5 Z0.2 E3\n"
+    t0 = time.perf_counter()
+    _, findings = audit(text, load_profile(PROFILE))
+    assert time.perf_counter() - t0 < 30
+    line = text.splitlines().index(f"G1 X{far} Y0 Z0.2 E2") + 1
+    assert ("outside", line) in [(f.kind, f.line) for f in findings]
+
+
 def test_audit_catches_a_fault_seeded_into_a_planned_gcode(box, search):
     """A planned file is clean; one inserted travel under the finished print is caught at its line."""
     profile = box["profile"]

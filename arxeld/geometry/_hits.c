@@ -21,6 +21,7 @@
 #include <string.h>
 
 #define MAX_CELLS_PER_POINT 4  /* a sparse spread of points gets coarser cells, not a larger grid */
+#define MAX_STEPS 400000.0     /* nozzle.MAX_STEPS */
 
 typedef struct {
     double tip_r;   /* tip radius + half a strand */
@@ -49,6 +50,8 @@ typedef struct {
  * squares are too close to r² to tell (hypot is a tenth of a plan's time otherwise). */
 static int within(double x, double y, double r) {
     double d2 = x * x + y * y, r2 = r * r;
+    if (!(r2 > 1e-200))  /* squares that underflow tell nothing */
+        return hypot(x, y) < r;
     if (d2 < r2 * (1 - 1e-12))
         return 1;
     if (d2 > r2 * (1 + 1e-12))
@@ -164,6 +167,12 @@ static int build_grid(Grid *g, const double *raw, const double *raw_time, const 
     double cells = (floor((x1 - x0) / cell) + 1) * (floor((y1 - y0) / cell) + 1);
     if (cells > limit)
         cell *= sqrt(cells / limit) * 1.01;
+    /* A spread along one line needs more than the square root: double the cell until it fits. */
+    cells = (floor((x1 - x0) / cell) + 1) * (floor((y1 - y0) / cell) + 1);
+    while (isfinite(cells) && cells > limit) {
+        cell *= 2;
+        cells = (floor((x1 - x0) / cell) + 1) * (floor((y1 - y0) / cell) + 1);
+    }
     int64_t nx = 1, ny = 1;  /* one cell for a spread that is not finite (each search then meets every point) */
     if (isfinite(cells))
         nx = (int64_t)floor((x1 - x0) / cell) + 1, ny = (int64_t)floor((y1 - y0) / cell) + 1;
@@ -269,15 +278,18 @@ static void search_tip(const Search *s, const Tip *t, Out *out) {
     }
 }
 
+/* A window's offset in cells, held within the grid's size (a wider window sees no more). */
+static int64_t offset(double o, int64_t n) { return !(o > -(double)n) ? -n : (o > (double)n ? n : (int64_t)o); }
+
 /* Per cell, the highest point in any cell that a position in it may search with the box
  * x0 .. x1, y0 .. y1 around it (mm): a position whose part of the hot end cannot reach that
  * high skips the part with one look instead of one per cell. NULL when memory ran out. */
 static double *window_top(const Grid *g, double x0, double y0, double x1, double y1) {
     /* A search from cell c meets cells c + floor(x0 / cell) - 1 .. c + floor(x1 / cell) + 1, and
      * one more each side for the slack and the rounding of the box's ends. */
-    int64_t ox0 = (int64_t)floor(x0 / g->cell) - 2, ox1 = (int64_t)floor(x1 / g->cell) + 2;
-    int64_t oy0 = (int64_t)floor(y0 / g->cell) - 2, oy1 = (int64_t)floor(y1 / g->cell) + 2;
     int64_t nx = g->nx, ny = g->ny;
+    int64_t ox0 = offset(floor(x0 / g->cell) - 2, nx), ox1 = offset(floor(x1 / g->cell) + 2, nx);
+    int64_t oy0 = offset(floor(y0 / g->cell) - 2, ny), oy1 = offset(floor(y1 / g->cell) + 2, ny);
     double *along_y = malloc((size_t)(nx * ny) * sizeof(double)), *out = malloc((size_t)(nx * ny) * sizeof(double));
     if (!along_y || !out) {
         free(along_y), free(out);
@@ -366,6 +378,8 @@ int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_po
         double d[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
         double length = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
         double steps = ceil(length / step - 1e-9);
+        if (steps > MAX_STEPS)
+            steps = MAX_STEPS;  /* nozzle.MAX_STEPS: a far position is already a finding */
         int64_t count = (steps > 1.0 ? (int64_t)steps : 1) + 1;
         int vertical = hypot(d[0], d[1]) < 1e-9;
         double p[3], low[2][3];

@@ -54,19 +54,28 @@ def available() -> bool:
     return _lib is not None
 
 
-def _f64(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64)
+def _f64(a, n: int | None = None, columns: int = 1) -> np.ndarray:
+    """A C-ordered float array; given ``n``, it must hold ``n`` rows of ``columns`` (C reads
+    that many, so a wrong length is refused here, not read past)."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if n is not None and a.size != n * columns:
+        raise ValueError(f"the collision search needs {n} rows of {columns}, got shape {a.shape}")
+    return a
 
 
-def _i64(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.int64)
+def _i64(a, n: int | None = None) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=np.int64)
+    if n is not None and a.size != n:
+        raise ValueError(f"the collision search needs {n} values, got shape {a.shape}")
+    return a
 
 
 def supported(starts: np.ndarray, s_time: np.ndarray, points: np.ndarray, p_time: np.ndarray,
               radius: float) -> np.ndarray:
     """Whether each start has a point of an earlier time at most ``radius`` away."""
-    out = np.zeros(len(starts), np.uint8)
-    if _lib.arxeld_supported(_f64(starts), _f64(s_time), len(starts), _f64(points), _f64(p_time), len(points),
+    k, m = len(starts), len(points)
+    out = np.zeros(k, np.uint8)
+    if _lib.arxeld_supported(_f64(starts, k, 3), _f64(s_time, k), k, _f64(points, m, 3), _f64(p_time, m), m,
                              float(radius), out) < 0:
         raise MemoryError("the support search ran out of memory")
     return out.astype(bool)
@@ -103,10 +112,11 @@ def search(nozzle, above: float, tips: np.ndarray, t_start: np.ndarray, t_end: n
     points within ρ of the tip's move's ends, nor, while the tip is within ρ of its move's
     start, the points of move ``attached[i]``."""
     model, poly, n_poly = _model(nozzle, above)
-    att = _i64(attached) if attached is not None else None
-    args = (model, poly, n_poly, int(later_only), _f64(tips), _f64(t_start), _f64(t_end), _f64(t_time),
-            att.ctypes.data if att is not None else None, len(tips), _f64(points), _f64(p_time), _i64(p_move),
-            len(points))
+    n, m = len(tips), len(points)
+    att = _i64(attached, n) if attached is not None else None
+    args = (model, poly, n_poly, int(later_only), _f64(tips, n, 3), _f64(t_start, n, 3), _f64(t_end, n, 3),
+            _f64(t_time, n), att.ctypes.data if att is not None else None, n, _f64(points, m, 3), _f64(p_time, m),
+            _i64(p_move, m), m)
     ti, qi = _collect(lambda *out: _lib.arxeld_hit_pairs(*args, *out), 2, max(1024, len(tips)))
     return ti, qi
 
@@ -117,9 +127,10 @@ def move_hits(nozzle, above: float, starts: np.ndarray, ends: np.ndarray, time: 
     """``search`` for whole moves, sampled and thinned in C as ``nozzle.move_hits`` says:
     (move, sample, point) index triples."""
     model, poly, n_poly = _model(nozzle, above)
-    att = _i64(attached) if attached is not None else None
-    args = (model, poly, n_poly, int(later_only), _f64(starts), _f64(ends), _f64(time),
-            att.ctypes.data if att is not None else None, len(starts), float(step), _f64(points), _f64(p_time),
-            _i64(p_move), len(points))
+    n, m = len(starts), len(points)
+    att = _i64(attached, n) if attached is not None else None
+    args = (model, poly, n_poly, int(later_only), _f64(starts, n, 3), _f64(ends, n, 3), _f64(time, n),
+            att.ctypes.data if att is not None else None, n, float(step), _f64(points, m, 3), _f64(p_time, m),
+            _i64(p_move, m), m)
     mi, ki, qi = _collect(lambda *out: _lib.arxeld_move_hits(*args, *out), 3, max(1024, len(starts)))
     return mi, ki, qi

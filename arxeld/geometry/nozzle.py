@@ -45,6 +45,8 @@ from . import kernel
 EPS_Z = 0.001  # mm: what "above" means where the strand has no width (tests of the bare model)
 STEP_MM = 0.25  # sampling step along moves
 PLAN_MARGIN_MM = 0.1  # extra tip radius while planning: covers sampling and the G-code's rounding
+SLACK_MM = 1e-6  # how much wider than the exact test the searches' windows are (as in _hits.c)
+MAX_STEPS = 400_000  # samples of one move at most (100 km at STEP_MM): a far position is already a finding
 SLICE_MM = 1.6  # height of the slices of the cone that hit_pairs searches one at a time (measured: 1 to 4 mm alike)
 
 
@@ -120,11 +122,14 @@ class Samples:
 
 
 def sample_moves(starts: np.ndarray, ends: np.ndarray, step: float = STEP_MM, first_move: int = 0) -> Samples:
-    """Sample the moves ``starts[i] -> ends[i]`` every ``step`` mm or less, both ends included."""
+    """Sample the moves ``starts[i] -> ends[i]`` every ``step`` mm or less, both ends included
+    (at most ``MAX_STEPS`` steps: a hostile file's move to the far end of the number line is
+    checked at its ends and sparsely between, not sampled into all memory)."""
     starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
     ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
     length = np.linalg.norm(ends - starts, axis=1)
-    count = np.maximum(1, np.ceil(length / step - 1e-9).astype(np.int64)) + 1
+    with np.errstate(invalid="ignore"):  # a NaN length casts to the smallest integer: 2 samples, as in _hits.c
+        count = np.maximum(1, np.minimum(np.ceil(length / step - 1e-9), MAX_STEPS).astype(np.int64)) + 1
     move = np.repeat(np.arange(len(starts)), count)
     first = np.cumsum(count) - count
     t = (np.arange(len(move)) - first[move]) / (count[move] - 1)
@@ -256,8 +261,10 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
         # tips below the highest point, by that much can meet; among those, each tip meets
         # the points in its own box: the outline's xy bounds and its window of heights.
         for lift, top, cone in parts:
-            q_keep = q_run[qz > tz.min() + lift]
-            t_keep = run[tz < qz.max() - lift]
+            # A hair wider than the exact test below, which alone decides: "q - p > lift" and
+            # "q > p + lift" round differently at the threshold.
+            q_keep = q_run[qz > tz.min() + lift - SLACK_MM]
+            t_keep = run[tz < qz.max() - lift + SLACK_MM]
             if len(q_keep) == 0 or len(t_keep) == 0:
                 continue
             if not cone:
