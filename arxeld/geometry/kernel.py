@@ -16,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import importlib.util
 import os
+import warnings
 
 import numpy as np
 
@@ -33,7 +34,13 @@ def _load():
     spec = importlib.util.find_spec("arxeld.geometry._hits")
     if spec is None or spec.origin is None:
         return None
-    lib = ctypes.CDLL(spec.origin)
+    try:
+        lib = ctypes.CDLL(spec.origin)
+        lib.arxeld_hit_pairs, lib.arxeld_move_hits, lib.arxeld_supported  # noqa: B018 (a stale build lacks one)
+    except (OSError, AttributeError) as exc:
+        warnings.warn(f"{spec.origin}: the compiled collision search cannot be loaded ({exc}); searching with "
+                      "numpy, several times slower (fix: pip install -e . to build it again)", stacklevel=2)
+        return None
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     lib.arxeld_hit_pairs.restype = lib.arxeld_supported.restype = i64
     lib.arxeld_hit_pairs.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, _F64, ptr, i64, _F64, _F64, _I64, i64,
