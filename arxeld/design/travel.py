@@ -25,7 +25,6 @@ from ..geometry.active import ActiveSet
 from ..geometry.nozzle import Nozzle, Samples, move_hits, sample_moves
 
 CHUNK = 512  # travels checked at once
-SWEEP = 64  # chunks between two sweeps of the whole active set for what no later travel can reach
 Segments = Callable[[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
@@ -47,15 +46,13 @@ def heights(exit_: np.ndarray, entry: np.ndarray, over: np.ndarray, segments: Se
     future_low = np.minimum(exit_[:-1, 2] + clearance, entry[1:, 2] + clearance)
     future_low = np.minimum.accumulate(future_low[::-1])[::-1]
     active = ActiveSet(2 * nozzle.head_reach, tags=1)
-    for c, a in enumerate(range(0, k - 1, CHUNK)):
+    for a in range(0, k - 1, CHUNK):
         b = min(a + CHUNK, k - 1)
         # Pieces a to b - 1 join the active set (travel t meets the pieces up to t).
         seg_a, seg_b, seg_piece = segments(a, b)
         new = sample_moves(seg_a, seg_b)
         active.add(new.points, seg_piece[new.move][:, None])
         floor = future_low[a] - nozzle.strand - 1e-6  # lower, a strand touches no tip from travel a on
-        if c % SWEEP == 0:
-            active.drop_below(floor)
         lifted = np.column_stack([exit_[a:b, :2], exit_[a:b, 2] + clearance])
         over = np.column_stack([entry[a + 1:b + 1, :2], entry[a + 1:b + 1, 2] + clearance])
         lo = np.minimum(lifted[:, :2].min(axis=0), over[:, :2].min(axis=0)) - nozzle.head_reach

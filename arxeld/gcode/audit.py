@@ -31,7 +31,6 @@ from .replay import Parser, Replay, replay
 __all__ = ["Auditor", "Finding", "Totals", "audit", "audit_file", "replay", "Replay"]
 
 READ_BYTES = 4 << 20  # how much of a file the audit replays at once
-SWEEP = 64  # chunks between two sweeps of the whole active set for what is out of reach
 
 
 @dataclass
@@ -72,7 +71,7 @@ class Auditor:
         # The active set: printed sample points, tagged with the stroke and the line that printed
         # each and its place in print order; ``drop_z``: what lies at or below it is out of reach.
         self.active = ActiveSet(2 * self.nozzle.head_reach, tags=3)
-        self.printed_samples, self.drop_z, self.chunks = 0, -np.inf, 0
+        self.printed_samples, self.drop_z = 0, -np.inf
         self.strokes = 0  # strokes checked so far
         self.prev_printed = False  # whether the last checked stroke printed
         self.floor_lines, self.floor_z = np.array([0]), np.array([-np.inf])  # running maximum of announced floors
@@ -188,9 +187,6 @@ class Auditor:
                               "neither on the bed nor on printed material")
             self.active.add(made.points, new_tags)
             self.drop_z = later_floor[b - 1] - max(nozzle.joint_radius, nozzle.strand)
-            self.chunks += 1
-            if self.chunks % SWEEP == 0:
-                self.active.drop_below(self.drop_z)
 
 
 def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,

@@ -225,8 +225,6 @@ typedef struct {
     double *reach_top[2];  /* window_top for the cone's box and for the head's */
 } Search;
 
-static double cone_radius(const Model *mo) { return mo->tip_r + fmax(mo->cone_length, 0.0) * mo->tan_theta; }
-
 /* Every printed point the hot end at one position hits, added to `out`. */
 static void search_tip(const Search *s, const Tip *t, Out *out) {
     const Model *mo = &s->model;
@@ -234,7 +232,7 @@ static void search_tip(const Search *s, const Tip *t, Out *out) {
     const int64_t *perm = s->perm;
     const double slack = 1e-6;  /* mm: the cells and height windows are searched this much wider */
     const double *p = t->p;
-    double cone_r = cone_radius(mo);
+    double cone_r = mo->reach;  /* the cone's top, with half a strand: as wide as it gets */
     int64_t at = clamp(floor((p[0] - g->x0) / g->cell), g->nx) * g->ny + clamp(floor((p[1] - g->y0) / g->cell), g->ny);
     for (int part = 0; part < 2; part++) {  /* the cone, then the head */
         double bx0 = part ? mo->box[0] : -cone_r, by0 = part ? mo->box[1] : -cone_r;
@@ -326,7 +324,7 @@ static int open_search(Search *s, const double *model_d, const double *poly, int
     s->reach_top[0] = s->reach_top[1] = NULL;
     if (build_grid(&s->grid, raw, raw_time, raw_move, m, model_d[10], &s->perm, &s->pts, &s->time, &s->move))
         return -1;
-    double r = cone_radius(&md);
+    double r = md.reach;
     s->reach_top[0] = window_top(&s->grid, -r, -r, r, r);
     s->reach_top[1] = window_top(&s->grid, md.box[0], md.box[1], md.box[2], md.box[3]);
     if (!s->reach_top[0] || !s->reach_top[1]) {

@@ -13,15 +13,20 @@ import numpy as np
 __all__ = ["ActiveSet"]
 
 
+SWEEP = 64  # queries between two sweeps of every cell for what lies below the floor
+
+
 class ActiveSet:
     """Points (n, 3), each with a row of whole-number tags (what printed it, when), by square
-    cells ``cell`` mm wide. What lies below a floor is dropped from the cells a query meets,
-    and from all of them on ``drop_below``; dropping it sooner or later changes no result,
-    since nothing from there on can reach it."""
+    cells ``cell`` mm wide. What lies below a query's floor is dropped from the cells it
+    meets, and from all of them every ``SWEEP`` queries (the cells no query meets any more
+    would keep it otherwise); dropping it sooner or later changes no result, since nothing
+    from there on can reach it."""
 
     def __init__(self, cell: float, tags: int) -> None:
         self.cell, self.tags = cell, tags
         self.cells: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray]]] = {}
+        self.queries = 0
 
     def _key(self, xy: np.ndarray) -> np.ndarray:
         """Cell indices of plane positions (clipped, so that a hostile file's far coordinates
@@ -57,7 +62,12 @@ class ActiveSet:
     def within(self, lo: np.ndarray, hi: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
         """The points above ``floor`` in the cells that the box ``lo`` .. ``hi`` (xy) meets, and
         their tags: all that lie in the box, and some around it (the searches that read them
-        are exact for any point; cutting them to the box costs more than searching them)."""
+        are exact for any point; cutting them to the box costs more than searching them).
+        ``floor`` never falls from one query to the next."""
+        self.queries += 1
+        if self.queries % SWEEP == 0:
+            for at in list(self.cells):
+                self._merged(at, floor)
         c0, c1 = self._key(lo), self._key(hi)
         if (c1 - c0 + 1).prod() > len(self.cells):  # a box wider than the set: visit what is there
             ats = [at for at in self.cells if c0[0] <= at[0] <= c1[0] and c0[1] <= at[1] <= c1[1]]
@@ -68,8 +78,3 @@ class ActiveSet:
         if not found:
             return np.zeros((0, 3)), np.zeros((0, self.tags), np.int64)
         return np.concatenate([p for p, _ in found]), np.concatenate([t for _, t in found])
-
-    def drop_below(self, floor: float) -> None:
-        """Drop, from every cell, the points at or below ``floor``."""
-        for at in list(self.cells):
-            self._merged(at, floor)

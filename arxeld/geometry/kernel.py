@@ -1,8 +1,9 @@
 """The compiled collision search (``_hits.c``), loaded with ctypes.
 
-``nozzle.hit_pairs`` and ``nozzle.move_hits`` use it when it was built (``pip install``
-compiles it; a machine without a C compiler still installs, and then searches with numpy
-and k-d trees, several times slower: README, "Libraries and why"). Both searches apply the one rule of ``nozzle.py``;
+``nozzle.hit_pairs``, ``nozzle.move_hits`` and ``nozzle.supported_starts`` use it when it
+was built (``pip install`` compiles it; a machine without a C compiler still installs, and
+then searches with numpy and k-d trees, several times slower: README, "Libraries and
+why"). Both searches apply the one rule of ``nozzle.py``;
 ``ARXELD_KERNEL=0`` in the environment makes every search use numpy, which is how the
 tests and the benchmarks compare them.
 
@@ -124,7 +125,7 @@ def search(nozzle, above: float, tips: np.ndarray, t_start: np.ndarray, t_end: n
     args = (model, poly, n_poly, int(later_only), _f64(tips, n, 3), _f64(t_start, n, 3), _f64(t_end, n, 3),
             _f64(t_time, n), att.ctypes.data if att is not None else None, n, _f64(points, m, 3), _f64(p_time, m),
             _i64(p_move, m), m)
-    ti, qi = _collect(lambda *out: _lib.arxeld_hit_pairs(*args, *out), 2, max(1024, len(tips)))
+    ti, qi = _collect(lambda *out: _lib.arxeld_hit_pairs(*args, *out), 2, max(1024, n))
     return ti, qi
 
 
