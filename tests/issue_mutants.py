@@ -9,10 +9,11 @@ ROOT = Path(__file__).resolve().parents[1]
 NUMPY = {"ARXELD_KERNEL": "0"}
 
 
-def compile_kernel() -> None:
-    so = importlib.util.find_spec("arxeld.geometry._hits").origin
+def compile_c(path: str) -> None:
+    """Build the C file at ``path`` over its installed extension, as pip builds it."""
+    so = importlib.util.find_spec(path.removesuffix(".c").replace("/", ".")).origin
     subprocess.run(["cc", "-O2", "-ffp-contract=off", "-shared", "-fPIC", "-I" + sysconfig.get_paths()["include"],
-                    str(ROOT / "arxeld/geometry/_hits.c"), "-o", so], check=True)
+                    str(ROOT / path), "-o", so], check=True)
 
 M = [
  ("budget's re-check of a swap", "arxeld/design/solver.py",
@@ -52,6 +53,17 @@ M = [
  ("G-code fills the whole path for every chunk", "arxeld/design/toolpath.py",
   '        p1 = int(np.searchsorted(self.out, b, "left"))\n', '        p1 = len(self.pos)\n        p0 = 0\n',
   "tests/test_toolpath_memory.py::test_the_gcodes_memory_follows_the_chunk_not_the_part"),
+ ("reader: the fast path past 15 digits", "arxeld/gcode/_text.c",
+  "if (significant <= 15 && fraction <= 22)", "if (fraction <= 22)",
+  "tests/test_gcode_text.py::test_the_reader_takes_numbers_as_python_does_and_g_codes_over_999_are_not_m_codes"),
+ ("reader: G over 999 taken", "arxeld/gcode/_text.c", "v >= 0 && v < 1000 ?", "v >= 0 ?",
+  "tests/test_gcode_text.py::test_the_reader_takes_numbers_as_python_does_and_g_codes_over_999_are_not_m_codes"),
+ ("reader: no tab after a letter", "arxeld/gcode/_text.c", "(s[j] == ' ' || s[j] == '\\t')", "s[j] == ' '",
+  "tests/test_gcode_text.py::test_the_compiled_reader_reads_every_text_as_numpy_does"),
+ ("writer: ties rounded by the product", "arxeld/gcode/_text.c", "if (fabs(frac - 0.5) > a * 4.5e-16 + 1e-300)", "if (1)",
+  "tests/test_gcode_text.py::test_the_compiled_writer_writes_what_python_writes_byte_for_byte"),
+ ("writer: no minus on negative zero", "arxeld/gcode/_text.c", "if (signbit(v)) *o++ = '-';", "if (v < 0) *o++ = '-';",
+  "tests/test_gcode_text.py::test_the_compiled_writer_writes_what_python_writes_byte_for_byte"),
  ("pair tables ignore the later leaf striking the earlier", "arxeld/design/solver.py",
   "                                                                   (e_tips, e_tip_time, c, c_time, False)):",
   "                                                                   )[:1]:",
@@ -67,11 +79,11 @@ for name, path, old, new, test, *env in M:
     f.write_text(src.replace(old, new))
     try:
         if path.endswith(".c"):
-            compile_kernel()
+            compile_c(path)
         r = subprocess.run([str(ROOT / ".venv/bin/python"), "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", test],
                            cwd=ROOT, capture_output=True, text=True, timeout=900, env={**os.environ, **(env[0] if env else {})})
     finally:
         f.write_text(src)
         if path.endswith(".c"):
-            compile_kernel()
+            compile_c(path)
     print(f"{'killed' if r.returncode else 'SURVIVED'}: {name} ({test.split('::')[1]})", flush=True)

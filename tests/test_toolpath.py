@@ -432,14 +432,16 @@ def test_the_audit_lists_at_most_limit_findings_of_a_kind_and_counts_as_many():
 
 @pytest.fixture(params=["compiled", "numpy"])
 def search(request, monkeypatch):
-    """The seeded-fault audits run with the compiled search and with numpy's, as on a machine where
-    the C file could not be built."""
+    """The seeded-fault audits run with the compiled search and G-code reader, and with numpy's, as
+    on a machine where the C files could not be built."""
+    from arxeld.gcode import text
     from arxeld.geometry import kernel
 
     if request.param == "numpy":
         monkeypatch.setattr(kernel, "_lib", None)
+        monkeypatch.setattr(text, "_lib", None)
     else:
-        assert kernel.available(), "the compiled search was not built (pip install -e .)"
+        assert kernel.available() and text.available(), "the C files were not built (pip install -e .)"
     return request.param
 
 

@@ -66,6 +66,21 @@ def test_gcode_does_not_depend_on_the_chunk(parts):
         assert path.lowest_after(b) == (z[b:].min() if b < len(z) else np.inf), b
 
 
+def test_the_compiled_writer_writes_the_plans_gcode_byte_for_byte(parts, monkeypatch):
+    """A machine without the C writer writes the same file, arxel comments, floors, dwells and
+    retracts included."""
+    from arxeld.gcode import text
+
+    grid, profile = parts[1]
+    path = Pieces.of(grid, profile)
+    assert text.available()
+    compiled = gcode(path, grid, profile)
+    monkeypatch.setattr(text, "_lib", None)
+    python = gcode(path, grid, profile)
+    assert compiled == python
+    assert all(word in python for word in ("; floor ", "; arxel ", "G4 P", "G0 X", " E"))
+
+
 def _gcode_peak(grid, profile, moves):
     """Bytes traced at the peak of making the G-code, above what was held before it."""
     path = Pieces.of(grid, profile)

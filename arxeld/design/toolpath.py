@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..gcode import text
 from ..gcode.replay import replay
 from ..geometry.nozzle import PLAN_MARGIN_MM, Nozzle
 from . import travel
@@ -270,36 +271,47 @@ def gcode_chunks(path: Pieces, grid, profile, moves: int = MOVES_PER_CHUNK) -> I
         feed = np.rint(np.where(travel, profile.speeds_mm_s.travel, speeds[k] * tp.speed) * 60).astype(np.int64)
         dwell_ms = np.rint(dwells[k] * ~travel * 1000).astype(int)
         retract_after = tp.retract_after & (r > 0)
-        special = (dwell_ms > 0) | retract_after | tp.retract_before | tp.prime_after | (tp.leaf_at >= 0)
         # A floor also covers where its move starts (the previous move's end).
         later = min(path.lowest_after(b), end_low)
         floor = np.minimum(np.minimum(np.minimum.accumulate(pts[::-1, 2])[::-1], prev[:, 2]), later)
-        # The numbers are arrays; the text is one %-format per line. numpy's string functions
-        # format element by element too, and measured slower by an order of magnitude.
-        rows = zip(travel.tolist(), pts[:, 0].tolist(), pts[:, 1].tolist(), pts[:, 2].tolist(), e.tolist(),
-                   feed.tolist())
-        out = [("G0 X%.3f Y%.3f Z%.3f F%d" % (x, y, zz, f)) if t else ("G1 X%.3f Y%.3f Z%.3f E%.5f F%d" % (x, y, zz, ee, f))
-               for t, x, y, zz, ee, f in rows]
-        for j in np.flatnonzero(special).tolist():  # the few lines with something before or after them
-            before, after = [], []
-            if tp.leaf_at[j] >= 0:
-                before.append("; arxel %d level %d piece %d" % (index[tp.leaf_at[j]], level[tp.leaf_at[j]],
-                                                                 tp.piece_at[j]))
-            if tp.retract_before[j]:
-                before.append("G1 E%.5f F1800" % (e[j] - r))
-            if dwell_ms[j] > 0:
-                after.append("G4 P%d" % dwell_ms[j])
-            if retract_after[j]:
-                after += ["G1 E%.5f F1800" % (e[j] - r), "G1 E%.5f F1800" % e[j]]
-            if tp.prime_after[j]:
-                after.append("G1 E%.5f F1800" % e[j])
-            out[j] = "\n".join(before + [out[j]] + after)
-        # Rounded down past the text's 3 decimals, so that no printed position is below it.
-        for j in range(-a % MOVES_PER_FLOOR, b - a, MOVES_PER_FLOOR):
-            out[j] = "; floor %.3f\n" % (np.floor(floor[j] * 1000 - 1) / 1000) + out[j]
+        # A ``; floor`` every MOVES_PER_FLOOR-th move of the file, rounded down past the
+        # text's 3 decimals, so that no printed position is below it.
+        floor_z = np.full(b - a, np.nan)
+        at = np.arange(-a % MOVES_PER_FLOOR, b - a, MOVES_PER_FLOOR)
+        floor_z[at] = np.floor(floor[at] * 1000 - 1) / 1000
+        leaf = np.maximum(tp.leaf_at, 0)
+        fields = (travel, pts[:, 0], pts[:, 1], pts[:, 2], e, feed, floor_z, np.where(tp.leaf_at >= 0, index[leaf], -1),
+                  level[leaf], tp.piece_at, tp.retract_before, dwell_ms, retract_after, tp.prime_after, r)
+        yield text.move_lines(*fields).decode("ascii") if text.available() else _move_lines(*fields)
         e_before = float(e[-1])
-        yield "\n".join(out) + "\n"
     yield end + "\n"
+
+
+def _move_lines(travel, x, y, z, e, feed, floor_z, arxel, level, piece, retract_before, dwell_ms, retract_after,
+                prime_after, r: float) -> str:
+    """``arxeld.gcode.text.move_lines`` in Python, where it was not built: one %-format a line
+    (numpy's string functions format element by element too, and measured slower by an
+    order of magnitude)."""
+    rows = zip(travel.tolist(), x.tolist(), y.tolist(), z.tolist(), e.tolist(), feed.tolist())
+    out = [("G0 X%.3f Y%.3f Z%.3f F%d" % (px, py, pz, f)) if t else ("G1 X%.3f Y%.3f Z%.3f E%.5f F%d" % (px, py, pz, pe, f))
+           for t, px, py, pz, pe, f in rows]
+    special = ~np.isnan(floor_z) | (arxel >= 0) | retract_before | (dwell_ms > 0) | retract_after | prime_after
+    for j in np.flatnonzero(special).tolist():  # the lines with something before or after them
+        before, after = [], []
+        if not np.isnan(floor_z[j]):
+            before.append("; floor %.3f" % floor_z[j])
+        if arxel[j] >= 0:
+            before.append("; arxel %d level %d piece %d" % (arxel[j], level[j], piece[j]))
+        if retract_before[j]:
+            before.append("G1 E%.5f F1800" % (e[j] - r))
+        if dwell_ms[j] > 0:
+            after.append("G4 P%d" % dwell_ms[j])
+        if retract_after[j]:
+            after += ["G1 E%.5f F1800" % (e[j] - r), "G1 E%.5f F1800" % e[j]]
+        if prime_after[j]:
+            after.append("G1 E%.5f F1800" % e[j])
+        out[j] = "\n".join(before + [out[j]] + after)
+    return "\n".join(out) + "\n"
 
 
 def gcode(path: Pieces, grid, profile) -> str:

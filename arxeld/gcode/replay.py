@@ -2,9 +2,10 @@
 
 Supported: G0/G1 (X Y Z E F), G4 (P S), G28 (home), G92 (X Y Z E), G90/G91, M82/M83; other
 commands are passed over, and so is any line whose first word is not a G or M command (a
-line number ``N..`` included). A chunk is tokenised at once: the common, strictly formed
-text (every letter directly followed by its number) by one ``np.fromstring`` over the
-chunk, anything else by one regular expression over the chunk; the modal state (absolute
+line number ``N..`` included). A chunk is tokenised at once, in one pass of C where
+``arxeld.gcode.text`` was built; else in numpy: the common, strictly formed text (every
+letter directly followed by its number) by one ``np.fromstring`` over the chunk, anything
+else by one regular expression over the chunk. The modal state (absolute
 or relative axes and extruder, G92 offsets, feed) is carried by cumulative sums and
 forward fills, so no Python code runs per line. Only G92 with an axis word splits a chunk
 (its offsets depend on the position reached), one numpy pass per split.
@@ -22,6 +23,8 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from . import text
 
 _LETTER = np.zeros(256, bool)
 _LETTER[ord("A"):ord("Z") + 1] = True
@@ -80,6 +83,31 @@ def _tokens(raw: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.frombuffer(letter_s[words].astype("S1").tobytes(), np.uint8), value_s[words].astype(np.float64), line
 
 
+def _commands(raw: bytes) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """``text.commands`` in numpy: each line's first word, coded (G n as n for n in 0 to
+    999, M n as 1000 + n, -1 for anything else), its 0-based line and its words."""
+    raw = raw.upper()
+    if b";" in raw:
+        raw = _COMMENT.sub(b"", raw)
+    letter, value, line = _tokens(raw)
+    if not len(letter):
+        return np.zeros(0), np.zeros(0, np.int64), {}
+    first = np.concatenate([[True], line[1:] != line[:-1]])
+    cmd_of = np.cumsum(first) - 1
+    head_letter, head_value = letter[first], value[first]
+    whole = (head_value == np.floor(head_value)) & (head_value >= 0)
+    code = np.where(whole & (head_letter == _G) & (head_value < 1000), head_value,
+                    np.where(whole & (head_letter == _M), 1000 + head_value, -1))
+    words = {}
+    param = ~first
+    for ch in text.WORDS:
+        v = np.full(len(code), np.nan)
+        sel = param & (letter == ord(ch))
+        v[cmd_of[sel]] = value[sel]  # the last of a repeated word wins
+        words[ch] = v
+    return code, line[first], words
+
+
 def _last_index(mask: np.ndarray) -> np.ndarray:
     """For each position, the index of the last True at or before it, or -1."""
     return np.maximum.accumulate(np.where(mask, np.arange(len(mask)), -1)) if len(mask) else np.zeros(0, np.int64)
@@ -108,10 +136,10 @@ class Parser:
         """A delta homes to the top of its build volume, over the bed's centre."""
         return cls((0.0, 0.0, profile.machine.build_height_mm), profile.speeds_mm_s.travel)
 
-    def parse(self, text: str | bytes) -> Replay:
+    def parse(self, chunk: str | bytes) -> Replay:
         """The moves of the next chunk of whole lines, from where the last chunk left off
         (its start position, modes, offsets, feed and line count)."""
-        raw = text.encode("ascii", "replace") if isinstance(text, str) else bytes(text)
+        raw = chunk.encode("ascii", "replace") if isinstance(chunk, str) else bytes(chunk)
         first_line = self.lines
         self.lines += raw.count(b"\n") + (0 if raw.endswith(b"\n") or not raw else 1)
         floors = np.zeros((0, 2))
@@ -119,32 +147,12 @@ class Parser:
             nl = np.flatnonzero(np.frombuffer(raw, np.uint8) == 10)
             found = list(_FLOOR.finditer(raw))  # planned G-code has one in 2,000 moves
             floors = np.array([[first_line + 1 + np.searchsorted(nl, m.start()), float(m[1])] for m in found]).reshape(-1, 2)
-        raw = raw.upper()
-        if b";" in raw:
-            raw = _COMMENT.sub(b"", raw)
-        letter, value, line = _tokens(raw)
         start = self.pos.copy()
-        if not len(letter):
-            return Replay(start[None], np.zeros(0, bool), np.zeros(0, np.int64), floors=floors)
-        # Commands: the first word of a line, when it is G or M and a whole number.
-        first = np.concatenate([[True], line[1:] != line[:-1]])
-        cmd_of = np.cumsum(first) - 1
-        head_letter, head_value = letter[first], value[first]
-        whole = head_value == np.floor(head_value)
-        code = np.where(whole & (head_letter == _G), head_value, np.where(whole & (head_letter == _M), 1000 + head_value, -1))
-        n_cmd = len(code)
-        words = {}
-        param = ~first
-        for ch in "XYZEFPS":
-            v = np.full(n_cmd, np.nan)
-            sel = param & (letter == ord(ch))
-            v[cmd_of[sel]] = value[sel]  # the last of a repeated word wins
-            words[ch] = v
-        cmd_line = line[first] + first_line + 1
+        code, line, words = text.commands(raw) if text.available() else _commands(raw)
         keep = code >= 0
-        if not keep.any():  # words, but no G or M command (T0, N12 ...)
+        if not keep.any():  # no G or M command (only comments, T0, N12 ...)
             return Replay(start[None], np.zeros(0, bool), np.zeros(0, np.int64), floors=floors)
-        code, cmd_line = code[keep], cmd_line[keep]
+        code, cmd_line = code[keep], line[keep] + first_line + 1
         words = {k: v[keep] for k, v in words.items()}
         return self._run(code, cmd_line, words, start, floors)
 

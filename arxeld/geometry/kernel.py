@@ -15,46 +15,23 @@ in each, only the heights that part can meet.
 from __future__ import annotations
 
 import ctypes
-import importlib.util
-import os
-import warnings
 
 import numpy as np
+
+from ..native import F64, I64, U8, load
 
 __all__ = ["available", "move_hits", "search", "supported"]
 
 CELL = 1.0  # cell side over the cone's reach (measured on a planned G-code: 0.5 to 1.5 alike, within noise)
 
-_F64 = np.ctypeslib.ndpointer(np.float64, flags="C_CONTIGUOUS")
-_I64 = np.ctypeslib.ndpointer(np.int64, flags="C_CONTIGUOUS")
-
-
-def _load():
-    if os.environ.get("ARXELD_KERNEL", "1") == "0":
-        return None
-    spec = importlib.util.find_spec("arxeld.geometry._hits")
-    if spec is None or spec.origin is None:
-        return None
-    try:
-        lib = ctypes.CDLL(spec.origin)
-        lib.arxeld_hit_pairs, lib.arxeld_move_hits, lib.arxeld_supported  # noqa: B018 (a stale build lacks one)
-    except (OSError, AttributeError) as exc:
-        warnings.warn(f"{spec.origin}: the compiled collision search cannot be loaded ({exc}); searching with "
-                      "numpy, several times slower (fix: pip install -e . to build it again)", stacklevel=2)
-        return None
-    i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    lib.arxeld_hit_pairs.restype = lib.arxeld_supported.restype = i64
-    lib.arxeld_hit_pairs.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, _F64, ptr, i64, _F64, _F64, _I64, i64,
-                                     _I64, _I64, i64]
-    lib.arxeld_move_hits.restype = i64
-    lib.arxeld_move_hits.argtypes = [_F64, _F64, i64, i64, _F64, _F64, _F64, ptr, i64, ctypes.c_double, _F64, _F64,
-                                     _I64, i64, _I64, _I64, _I64, i64]
-    lib.arxeld_supported.argtypes = [_F64, _F64, i64, _F64, _F64, i64, ctypes.c_double,
-                                     np.ctypeslib.ndpointer(np.uint8, flags="C_CONTIGUOUS")]
-    return lib
-
-
-_lib = _load()
+_i64, _ptr = ctypes.c_int64, ctypes.c_void_p
+_lib = load("arxeld.geometry._hits", {
+    "arxeld_hit_pairs": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, F64, _ptr, _i64, F64, F64, I64, _i64, I64, I64,
+                                _i64]),
+    "arxeld_move_hits": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, _ptr, _i64, ctypes.c_double, F64, F64, I64,
+                                _i64, I64, I64, I64, _i64]),
+    "arxeld_supported": (_i64, [F64, F64, _i64, F64, F64, _i64, ctypes.c_double, U8]),
+}, "collision search")
 
 
 def available() -> bool:
