@@ -46,6 +46,20 @@ def test_the_compiled_reader_reads_every_text_as_numpy_does(seed):
         assert _same(words[w], n_words[w][keep]), w
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_the_compiled_reader_reads_random_bytes_as_numpy_does(seed):
+    """Any byte at all, and the bytes of G-code words shuffled (numbers such as "1-2" made
+    numpy's fast path raise before it fell back to the expression)."""
+    rng = np.random.default_rng(seed)
+    alpha = np.frombuffer(b"GMXYZEFPSgxyz0123456789.+- \t\n;\r*N", np.uint8)
+    for raw in (rng.integers(0, 256, 4000, dtype=np.uint8).tobytes(), alpha[rng.integers(0, len(alpha), 4000)].tobytes()):
+        code, line, words = text.commands(raw)
+        n_code, n_line, n_words = _commands(raw)
+        keep = n_code >= 0
+        assert _same(code, n_code[keep]) and np.array_equal(line, n_line[keep])
+        assert all(_same(words[w], n_words[w][keep]) for w in text.WORDS)
+
+
 def test_the_reader_takes_numbers_as_python_does_and_g_codes_over_999_are_not_m_codes():
     numbers = ["12345678901234567890", "0.1234567890123456789012345", "-.5", "+3", "1.", "007", "-0",
                "0.30000000000000004", "9007199254740993", "123456789012345.6", "1" * 400 + ".5"]

@@ -272,6 +272,15 @@ def test_replay_reads_loose_text_as_it_reads_strict_text():
     assert len(parser.parse("T0\nN5 X3\n").line) == 0 and parser.lines == 2  # words, but no command
 
 
+def test_the_numpy_replay_reads_a_malformed_number_without_raising(monkeypatch):
+    """Strictly formed but for the number: newer numpy raises where it used to warn."""
+    from arxeld.gcode import text
+
+    monkeypatch.setattr(text, "_lib", None)
+    rp = replay("G1 X1-2 Y3 Z4\nG1 X5 Y6 Z7\n")
+    assert rp.points.tolist() == [[0, 0, 0], [1, 3, 4], [5, 6, 7]] and rp.line.tolist() == [1, 2]
+
+
 def test_the_replay_starts_at_home_and_g28_rises_before_it_moves_over():
     text = "G1 X10 Y0 Z5 F600\nG28\nG1 X0 Y0 Z200\n"
     rp = Parser(home=(0.0, 0.0, 250.0)).parse(text)

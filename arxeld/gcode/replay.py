@@ -66,9 +66,14 @@ def _tokens(raw: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     strict = len(starts) == len(letters) and (len(letters) == 0 or (letters[-1] + 1 < len(b) and np.array_equal(
         letters + 1, starts)))
     if strict:
+        # A malformed number ("X1-2") ends the parse early with a DeprecationWarning, or with
+        # a ValueError in newer numpy: either way the expression below reads the chunk.
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # a malformed number ends the parse early
-            values = np.fromstring(raw.translate(_TO_SPACE), sep=" ") if len(letters) else np.zeros(0)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            try:
+                values = np.fromstring(raw.translate(_TO_SPACE), sep=" ") if len(letters) else np.zeros(0)
+            except ValueError:
+                values = np.zeros(0)
         if len(values) == len(letters):
             return b[letters], values, np.searchsorted(newlines, letters)
     # Anything else (spaces after a letter, letters without numbers, checksums, stray
