@@ -33,7 +33,7 @@ _NUMBER[[ord(c) for c in "0123456789.+-"]] = True
 _TO_SPACE = bytes(32 if (65 <= i <= 90 or i in (9, 10, 13)) else i for i in range(256))
 _COMMENT = re.compile(rb";[^\n]*")
 _TOKEN = re.compile(rb"([A-Z])[ \t]*([-+]?\d*\.?\d+)|\n")
-_FLOOR = re.compile(rb"(?m)^; floor ([-+]?\d*\.?\d+)")
+_FLOOR = re.compile(rb"; floor ([-+]?\d*\.?\d+)")
 _G, _M = ord("G"), ord("M")
 HOMING_MM_S = 50.0  # the feed of G28's moves when the caller gives none
 
@@ -113,6 +113,22 @@ def _commands(raw: bytes) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]
     return code, line[first], words
 
 
+def _floors(raw: bytes, first_line: int) -> np.ndarray:
+    """(line, height) of every ``; floor Z`` that starts a line of ``raw``. Found with
+    ``bytes.find``: planned G-code has one in 2,000 moves, and a regular expression anchored
+    at every line start tries every byte of the chunk."""
+    found, line, counted = [], first_line + 1, 0
+    at = raw.find(b"; floor ")
+    while at >= 0:
+        m = _FLOOR.match(raw, at) if at == 0 or raw[at - 1] == 10 else None
+        if m:
+            line += raw.count(b"\n", counted, at)
+            counted = at
+            found.append((line, float(m[1])))
+        at = raw.find(b"; floor ", at + 1)
+    return np.array(found, dtype=np.float64).reshape(-1, 2)
+
+
 def _last_index(mask: np.ndarray) -> np.ndarray:
     """For each position, the index of the last True at or before it, or -1."""
     return np.maximum.accumulate(np.where(mask, np.arange(len(mask)), -1)) if len(mask) else np.zeros(0, np.int64)
@@ -147,11 +163,7 @@ class Parser:
         raw = chunk.encode("ascii", "replace") if isinstance(chunk, str) else bytes(chunk)
         first_line = self.lines
         self.lines += raw.count(b"\n") + (0 if raw.endswith(b"\n") or not raw else 1)
-        floors = np.zeros((0, 2))
-        if b"; floor" in raw:
-            nl = np.flatnonzero(np.frombuffer(raw, np.uint8) == 10)
-            found = list(_FLOOR.finditer(raw))  # planned G-code has one in 2,000 moves
-            floors = np.array([[first_line + 1 + np.searchsorted(nl, m.start()), float(m[1])] for m in found]).reshape(-1, 2)
+        floors = _floors(raw, first_line)
         start = self.pos.copy()
         code, line, words = text.commands(raw) if text.available() else _commands(raw)
         keep = code >= 0
