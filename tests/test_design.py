@@ -828,25 +828,32 @@ def test_neighbour_pairs_are_every_pair_within_reach(which, ulna, box_fine):
     assert len(grid.level_counts()) >= 2 and want.sum() > len(size)
 
 
+SKEWED_HEAD = [[-20, 14], [12, 10], [16, -6], [0, -25], [-22, -8]]  # off centre on both axes, not a box
+
+
 @pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
-@pytest.mark.parametrize("name", ["anycubic-kossel", "needle"])
-def test_hit_pairs_agree_with_bruteforce_on_random_points(name, compiled):
+@pytest.mark.parametrize("name", ["anycubic-kossel", "needle", "skewed"])
+def test_hit_pairs_agree_with_bruteforce_on_random_points(name, compiled, tmp_path):
     """Every (tip, point) pair of random tips and points, with no exemption in play: the
     compiled search with its cells and height windows, and the k-d search with its boxes,
     slices and runs, each find exactly the pairs the brute-force formula (cone, cone-top disc
     and head polygon by winding number) says are hit. A box or cell range too narrow or a
-    polygon test gone wrong loses pairs; a wrong exact test adds some."""
+    polygon test gone wrong loses pairs; a wrong exact test adds some. The stock heads are
+    symmetric in y, so a third head is off centre on both axes: a box centred wrongly on
+    either keeps pairs of the stock heads."""
     from arxeld.geometry import kernel
     from arxeld.geometry.nozzle import Nozzle, Samples, hit_pairs
 
     assert kernel.available() or not compiled, "the compiled search was not built (pip install -e .)"
 
+    if name == "skewed":
+        name = str(tmp_path / write_profile(tmp_path, {"head_polygon_mm": SKEWED_HEAD}))
     profile = load_profile(name)
     tool = bf.Tool.of(profile)
     nozzle = Nozzle.from_profile(profile)
     rng = np.random.default_rng(7)
     tips = rng.uniform([-5, -5, 0], [5, 5, 6], (300, 3))
-    points = rng.uniform([-35, -25, 0], [35, 25, 20], (6000, 3))
+    points = rng.uniform([-35, -35, 0], [35, 35, 20], (6000, 3))
     far = np.full((len(tips), 3), 1e4)  # moves' ends far away: no joint is exempt
     got = set(zip(*map(np.ndarray.tolist, hit_pairs(nozzle, Samples(tips, np.arange(len(tips)), far, far),
                                                    Samples(points, np.zeros(len(points), int), points, points),
