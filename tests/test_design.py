@@ -828,26 +828,29 @@ def test_neighbour_pairs_are_every_pair_within_reach(which, ulna, box_fine):
     assert len(grid.level_counts()) >= 2 and want.sum() > len(size)
 
 
-SKEWED_HEAD = [[-20, 14], [12, 10], [16, -6], [0, -25], [-22, -8]]  # off centre on both axes, not a box
+# Heads beside the stock ones: off centre on both axes and not a box; a triangle off to one
+# side that does not cover the cone's top disc (which the head always includes).
+ODD_HEADS = {"skewed": [[-20, 14], [12, 10], [16, -6], [0, -25], [-22, -8]], "triangle": [[2, -3], [22, 4], [6, 20]]}
 
 
 @pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
-@pytest.mark.parametrize("name", ["anycubic-kossel", "needle", "skewed"])
+@pytest.mark.parametrize("name", ["anycubic-kossel", "needle", *ODD_HEADS])
 def test_hit_pairs_agree_with_bruteforce_on_random_points(name, compiled, tmp_path):
     """Every (tip, point) pair of random tips and points, with no exemption in play: the
     compiled search with its cells and height windows, and the k-d search with its boxes,
     slices and runs, each find exactly the pairs the brute-force formula (cone, cone-top disc
     and head polygon by winding number) says are hit. A box or cell range too narrow or a
     polygon test gone wrong loses pairs; a wrong exact test adds some. The stock heads are
-    symmetric in y, so a third head is off centre on both axes: a box centred wrongly on
-    either keeps pairs of the stock heads."""
+    boxes symmetric in y around the cone's top disc: a box centred wrongly in y, a crossing
+    test wrong on slanted edges, or the disc left out of the head keeps every pair of theirs
+    (found by mutmut), not of ``ODD_HEADS``."""
     from arxeld.geometry import kernel
     from arxeld.geometry.nozzle import Nozzle, Samples, hit_pairs
 
     assert kernel.available() or not compiled, "the compiled search was not built (pip install -e .)"
 
-    if name == "skewed":
-        name = str(tmp_path / write_profile(tmp_path, {"head_polygon_mm": SKEWED_HEAD}))
+    if name in ODD_HEADS:
+        name = str(tmp_path / write_profile(tmp_path, {"head_polygon_mm": ODD_HEADS[name]}))
     profile = load_profile(name)
     tool = bf.Tool.of(profile)
     nozzle = Nozzle.from_profile(profile)
@@ -911,6 +914,10 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     want, got = (supported_starts(probe, probe_time, printed.points, order[1], nozzle.joint_radius - 1e-9,
                                   compiled=c) for c in (False, True))
     assert np.array_equal(got, want) and 50 < want.sum() < len(want) - 50
+    for c in (False, True):  # nothing printed yet, or nothing to check: one answer per start
+        assert supported_starts(probe, probe_time, np.zeros((0, 3)), np.zeros(0), 0.5, compiled=c).tolist() == \
+            [False] * len(probe)
+        assert supported_starts(probe[:0], probe_time[:0], printed.points, order[1], 0.5, compiled=c).shape == (0,)
     # Each rule decides pairs here: without it the numpy search finds more.
     every = hit_pairs(nozzle, tips, printed, compiled=False)
     later = hit_pairs(nozzle, tips, printed, later_only=True, compiled=False)
