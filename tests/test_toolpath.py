@@ -360,32 +360,68 @@ def test_audit_file_reads_in_blocks_and_names_the_byte_that_is_not_ascii(box, tm
     assert [(x.kind, x.line) for x in audit_file(f, box["profile"])[1]] == [("outside", 6)]
 
 
-def test_the_audit_holds_a_file_to_its_floors_and_forgets_what_lies_below_them():
-    """A tower of posts, slab after slab, each slab announcing its floor: the active set stays
-    one slab deep. A move below an announced floor is a finding at its line."""
-    profile = load_profile(PROFILE)
+def _tower(floors: bool) -> str:
+    """A tower of posts, 40 slabs of 2 mm, each slab announcing its floor (or not)."""
     rows, e = [], 0.0
     for slab in range(40):
         z = slab * 2.0
-        rows.append(f"; floor {z:.3f}")
+        rows.append(f"; floor {z:.3f}" if floors else "; slab")
         for i in range(6):
             x = -50 + 20 * i
             e += 0.1
             rows += [f"G0 X{x} Y0 Z{z + 4:.1f}", f"G0 X{x} Y0 Z{z:.1f}", f"G1 X{x} Y0 Z{z + 2:.1f} E{e:.2f} F300",
                      f"G0 X{x} Y0 Z{z + 4:.1f}"]
-    text = HEAD + "G0 X-50 Y0 Z0\n" + "\n".join(rows) + "\n"
+    return HEAD + "G0 X-50 Y0 Z0\n" + "\n".join(rows) + "\n"
+
+
+def _held_span(auditor) -> float:
+    held = np.concatenate([p for parts in auditor.active.cells.values() for p, _ in parts])
+    return float(held[:, 2].max() - held[:, 2].min())
+
+
+def test_the_audit_holds_a_file_to_its_floors_and_forgets_what_lies_below_them():
+    """A tower of posts, slab after slab, each slab announcing its floor: the active set stays
+    one slab deep. A move below an announced floor is a finding at its line."""
+    profile = load_profile(PROFILE)
+    text = _tower(floors=True)
     auditor = Auditor(profile, chunk=6)
     auditor.feed(text)
     _, findings = auditor.finish()
     assert findings == []
-    held = np.concatenate([p for parts in auditor.active.cells.values() for p, _ in parts])
-    span = held[:, 2].max() - held[:, 2].min()
+    span = _held_span(auditor)
     assert span < 2.0 + 2 * profile.nozzle.joint_radius_mm, span  # not the whole 80 mm tower
     dipped = text.replace("; floor 40.000\n", "; floor 40.000\nG0 X-50 Y0 Z38\n")
     line = dipped.splitlines().index("G0 X-50 Y0 Z38") + 1
     _, findings = audit(dipped, profile)
     assert ("floor", line) in [(f.kind, f.line) for f in findings]
     assert "below the floor of 40 mm" in next(f.detail for f in findings if f.kind == "floor")
+
+
+def test_audit_file_finds_the_floors_of_a_file_that_announces_none(tmp_path, monkeypatch):
+    """G-code from elsewhere has no ``; floor`` lines: ``audit_file`` replays it once for the
+    lowest position from every ``FLOOR_LINES``-th line on, and forgets by those, so the
+    active set stays a few slabs deep, not the whole tower; the findings are those of the
+    plain audit."""
+    profile = load_profile(PROFILE)
+    text = _tower(floors=False) + "G0 X-50 Y0 Z90\nG0 X-50 Y0 Z77\n"  # last line: down into the top post
+    f = tmp_path / "other.gcode"
+    f.write_text(text)
+    monkeypatch.setattr(audit_module, "READ_BYTES", 600)  # blocks of about 2 slabs, cut mid-line
+    monkeypatch.setattr(audit_module, "FLOOR_LINES", 50)  # a floor every 3 slabs: the tower has 1,000 lines
+    made = []
+
+    class Kept(Auditor):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(audit_module, "Auditor", Kept)
+    want = [(x.kind, x.line) for x in audit(text, profile)[1]]
+    got = [(x.kind, x.line) for x in audit_file(f, profile)[1]]
+    assert got == want and ("collision", text.count("\n")) in got
+    assert len(made[-1].assumed_z) > 15 and _held_span(made[-1]) < 12.0  # a few blocks of the 80 mm tower
+    monkeypatch.setattr(audit_module, "_lowest_ahead", lambda *a: None)  # without the first replay
+    assert [(x.kind, x.line) for x in audit_file(f, profile)[1]] == want and _held_span(made[-1]) > 70.0
 
 
 def test_audit_passes_a_clean_snippet():

@@ -11,8 +11,10 @@ What can still be reached: a printed point is hit only by a tip below it (by les
 a strand above it), and by nothing farther away sideways than the print head. The planner
 announces, at the start of each chunk it writes, ``; floor Z``: no position from there on
 is lower than Z. The audit holds the file to every floor it announced (a position below one
-is a finding) and forgets the material that no tip above the floor can touch. A file with
-no floors keeps all its printed points.
+is a finding) and forgets the material that no tip above the floor can touch. For a file
+that announces none (G-code from elsewhere), ``audit_file`` replays it once first for the
+lowest position from every 2,000th line on, and the audit forgets by those
+(``assume_floors``), so its memory stays flat as well.
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ class Auditor:
         self.strokes = 0  # strokes checked so far
         self.prev_printed = False  # whether the last checked stroke printed
         self.floor_lines, self.floor_z = np.array([0]), np.array([-np.inf])  # running maximum of announced floors
+        self.assumed_lines, self.assumed_z = np.array([0]), np.array([-np.inf])  # floors known, not announced
 
     def feed(self, text: str | bytes) -> None:
         self._take(self.parser.parse(text), final=False)
@@ -89,9 +92,20 @@ class Auditor:
             self.counts[kind] += 1
             self.findings.append(Finding(kind, line, detail))
 
+    def assume_floors(self, lines: np.ndarray, z: np.ndarray) -> None:
+        """No position after line ``lines[i]`` is lower than ``z[i]`` (both rising), as the
+        caller knows from the file itself: the audit forgets what lies out of reach from
+        there on, and checks nothing against these floors."""
+        self.assumed_lines = np.concatenate([[0], lines]).astype(np.int64)
+        self.assumed_z = np.concatenate([[-np.inf], z])
+
     def _floor_at(self, lines: np.ndarray) -> np.ndarray:
         """The highest floor announced before each line (-inf before any)."""
         return self.floor_z[np.searchsorted(self.floor_lines, lines, "left") - 1]
+
+    def _known_floor_at(self, lines: np.ndarray) -> np.ndarray:
+        """The highest floor announced or assumed before each line: what the audit forgets by."""
+        return np.maximum(self._floor_at(lines), self.assumed_z[np.searchsorted(self.assumed_lines, lines, "left") - 1])
 
     def _take(self, rp: Replay, final: bool) -> None:
         t, m = self.totals, self.profile.machine
@@ -145,7 +159,7 @@ class Auditor:
         # graze): the print rises slab by slab, so the set stays about one floor of material.
         # A chunk's strokes are close together, so each chunk meets only the active points
         # within the head's reach of its own box.
-        later_floor = self._floor_at(np.concatenate([s_line[1:], [next_line]]))
+        later_floor = self._known_floor_at(np.concatenate([s_line[1:], [next_line]]))
         for a in range(0, n, self.chunk):
             if self.cancel is not None:
                 self.cancel.check()
@@ -199,10 +213,9 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
     return auditor.finish()
 
 
-def audit_file(path: Path, profile, limit: int = 1000) -> tuple[Totals, list[Finding]]:
-    """``audit`` of a file, read ``READ_BYTES`` at a time (cut after a newline), so that
-    memory stays flat in the file's length. Raises UnicodeDecodeError on a non-ASCII byte."""
-    auditor = Auditor(profile, limit)
+def _blocks(path: Path):
+    """The file in whole lines, ``READ_BYTES`` at a time (cut after a newline). Raises
+    UnicodeDecodeError, with its offset in the file, on a non-ASCII byte."""
     offset, tail = 0, b""
     with open(path, "rb") as f:
         while True:
@@ -215,6 +228,39 @@ def audit_file(path: Path, profile, limit: int = 1000) -> tuple[Totals, list[Fin
             except UnicodeDecodeError as exc:  # where in the file, not in the block
                 raise UnicodeDecodeError("ascii", exc.object, offset + exc.start, offset + exc.end, exc.reason) from None
             offset += len(whole)
-            auditor.feed(whole)
+            yield whole
             if not block:
-                return auditor.finish()
+                return
+
+
+FLOOR_LINES = 2_000  # lines per floor that audit_file finds in a file that announces none
+
+
+def _lowest_ahead(path: Path, profile) -> tuple[np.ndarray, np.ndarray] | None:
+    """For a file that announces no floor in its first block: every ``FLOOR_LINES`` lines,
+    the lowest position from there to the end of the file, as (line before, height) for
+    ``Auditor.assume_floors`` (one replay of the file, no checks). None for a file that
+    announces floors, as planned G-code does from its first lines."""
+    parser, lowest = Parser.for_profile(profile), np.zeros(0)
+    for block in _blocks(path):
+        if parser.lines == 0 and (block.startswith(b"; floor ") or b"\n; floor " in block):
+            return None
+        rp = parser.parse(block)
+        group = rp.line // FLOOR_LINES  # each move's group of lines, and its lower end
+        if len(group):
+            lowest = np.concatenate([lowest, np.full(int(group[-1]) + 1 - len(lowest), np.inf)])
+            np.minimum.at(lowest, group, np.minimum(rp.points[:-1, 2], rp.points[1:, 2]))
+    lowest = np.minimum.accumulate(lowest[::-1])[::-1]
+    return np.arange(len(lowest)) * FLOOR_LINES - 1, lowest
+
+
+def audit_file(path: Path, profile, limit: int = 1000) -> tuple[Totals, list[Finding]]:
+    """``audit`` of a file, read ``READ_BYTES`` at a time, so that memory stays flat in the
+    file's length (for a file without floors, after a first replay that finds them: see
+    ``_lowest_ahead``). Raises UnicodeDecodeError on a non-ASCII byte."""
+    auditor = Auditor(profile, limit)
+    if (found := _lowest_ahead(path, profile)) is not None:
+        auditor.assume_floors(*found)
+    for block in _blocks(path):
+        auditor.feed(block)
+    return auditor.finish()
