@@ -3,6 +3,9 @@ Python twins and against Python's own float() and %-format: the same commands, w
 values from any text, and the same bytes from any numbers."""
 
 import random
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -28,6 +31,12 @@ def _text(rng: random.Random, lines: int) -> bytes:
     for _ in range(lines):
         out.append("".join(rng.choice(PIECES) + rng.choice(["", " ", " ", "\t"]) for _ in range(rng.randint(0, 7))))
     return "\n".join(out).encode("latin-1")
+
+
+def test_an_empty_chunk_is_empty_text_in_both_writers():
+    fields = (np.zeros(0, bool), *[np.zeros(0)] * 4, np.zeros(0, np.int64), np.zeros(0), *[np.zeros(0, np.int64)] * 3,
+              np.zeros(0, bool), np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool), 1.0)
+    assert text.move_lines(*fields) == b"" and _move_lines(*fields) == ""
 
 
 def _same(a: np.ndarray, b: np.ndarray) -> bool:
@@ -96,3 +105,39 @@ def test_the_compiled_writer_writes_what_python_writes_byte_for_byte(seed):
     python = _move_lines(*fields)
     assert compiled.decode("ascii") == python
     assert b"-0.000" in compiled and b"1e+300" not in compiled and b"nan" in compiled  # the hard cases were there
+
+
+LOCALE_CHECK = r"""
+import locale, sys
+import numpy as np
+from arxeld.design.toolpath import _move_lines
+from arxeld.gcode import text
+from arxeld.gcode.replay import _commands
+locale.setlocale(locale.LC_ALL, "de_DE.UTF-8")
+assert locale.localeconv()["decimal_point"] == ","
+v = np.array([10.0625, 1e17, 2.5e-3])  # ties and a large value: the C writer hands these to printf
+one = np.ones(3)
+fields = (one < 0, v, v, v, v, np.ones(3, np.int64), v, -np.ones(3, np.int64), one.astype(np.int64),
+          one.astype(np.int64), one > 0, np.zeros(3, np.int64), one > 0, one > 0, 0.5)
+assert text.move_lines(*fields).decode() == _move_lines(*fields), text.move_lines(*fields)
+raw = b"G1 Y0.12345678901234567 X123456789012345678.25\n"  # too many digits: strtod reads these
+code, line, words = text.commands(raw)
+want = _commands(raw)[2]
+assert words["Y"].tolist() == want["Y"].tolist() == [0.12345678901234567], words["Y"]
+assert words["X"].tolist() == want["X"].tolist()
+print("ok")
+"""
+
+
+def test_numbers_are_read_and_written_with_a_point_under_a_comma_locale(tmp_path):
+    """Another library in the process may set a locale whose decimal point is a comma (as
+    matplotlib may); printf and strtod follow it, Python's float() and %-format do not."""
+    if shutil.which("localedef") is None:
+        pytest.skip("no localedef to build a comma locale with")
+    built = subprocess.run(["localedef", "-i", "de_DE", "-f", "UTF-8", str(tmp_path / "de_DE.UTF-8")],
+                           capture_output=True, text=True)
+    if not (tmp_path / "de_DE.UTF-8").exists():
+        pytest.skip(f"localedef could not build de_DE: {built.stderr.strip()[:200]}")
+    run = subprocess.run([sys.executable, "-c", LOCALE_CHECK], capture_output=True, text=True,
+                         env={"LOCPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}, timeout=60)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]

@@ -311,7 +311,7 @@ def _move_lines(travel, x, y, z, e, feed, floor_z, arxel, level, piece, retract_
         if prime_after[j]:
             after.append("G1 E%.5f F1800" % e[j])
         out[j] = "\n".join(before + [out[j]] + after)
-    return "\n".join(out) + "\n"
+    return "\n".join(out) + "\n" if out else ""
 
 
 def gcode(path: Pieces, grid, profile) -> str:

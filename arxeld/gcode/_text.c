@@ -9,11 +9,13 @@
  * Both produce exactly what their numpy twins produce (tests/test_gcode_text.py holds
  * them to it, byte for byte): words follow the regular expression of replay._TOKEN,
  * numbers are read correctly rounded as Python's float() reads them, and written
- * correctly rounded as Python's "%.3f" writes them. Loaded with ctypes; the module init
+ * correctly rounded as Python's "%.3f" writes them, with a point whatever the locale. Loaded with ctypes; the module init
  * below only makes the file an importable extension, so that setuptools builds it and
  * importlib finds its path.
  */
+#define _GNU_SOURCE /* strtod_l, newlocale, uselocale */
 #include <Python.h>
+#include <locale.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -21,6 +23,14 @@
 #include <string.h>
 
 static const char WORDS[] = "XYZEFPS"; /* replay's parameter words, in the order of the output rows */
+
+/* The "C" numeric locale: strtod and printf follow the process's LC_NUMERIC, which another
+ * library may set to one with a decimal comma; Python's float() and %-format never do. */
+static locale_t C_NUMERIC = (locale_t)0;
+
+__attribute__((constructor)) static void make_c_numeric(void) {  /* at load, before any thread calls */
+    C_NUMERIC = newlocale(LC_NUMERIC_MASK, "C", (locale_t)0);
+}
 
 static int is_digit(uint8_t c) { return c >= '0' && c <= '9'; }
 
@@ -68,7 +78,7 @@ static int64_t number(const uint8_t *s, int64_t j, int64_t n, double *value) {
     }
     memcpy(text, s + j, (size_t)len);
     text[len] = 0;
-    *value = strtod(text, NULL);
+    *value = C_NUMERIC ? strtod_l(text, NULL, C_NUMERIC) : strtod(text, NULL);
     if (text != small) free(text);
     return k;
 }
@@ -121,7 +131,7 @@ int64_t arxeld_commands(const uint8_t *s, int64_t n, double *code, int64_t *line
             line[cmd] = ln;
             for (int w = 0; w < 7; w++) words[w * cap + cmd] = NAN;
         } else if (cmd >= 0) {
-            const char *w = strchr(WORDS, c);
+            const char *w = strchr(WORDS, c);  /* c is a letter, never the terminator */
             if (w != NULL) words[(w - WORDS) * cap + cmd] = v;
         }
     }
@@ -175,7 +185,10 @@ static char *put_fixed(char *o, double v, int places) {
             return o + places;
         }
     }
-    return o + snprintf(o, MAX_FIXED + 1, "%.*f", places, v);
+    locale_t before = uselocale(C_NUMERIC);  /* (locale_t)0 leaves the locale as it is */
+    int written = snprintf(o, MAX_FIXED + 1, "%.*f", places, v);
+    uselocale(before);
+    return o + written;
 }
 
 static char *put_e_line(char *o, double e) {  /* a retract or prime: E alone */

@@ -96,7 +96,7 @@ def _commands(raw: bytes) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]
         raw = _COMMENT.sub(b"", raw)
     letter, value, line = _tokens(raw)
     if not len(letter):
-        return np.zeros(0), np.zeros(0, np.int64), {}
+        return np.zeros(0), np.zeros(0, np.int64), {w: np.zeros(0) for w in text.WORDS}
     first = np.concatenate([[True], line[1:] != line[:-1]])
     cmd_of = np.cumsum(first) - 1
     head_letter, head_value = letter[first], value[first]

@@ -55,5 +55,5 @@ def move_lines(travel, x, y, z, e, feed, floor_z, arxel, level, piece, retract_b
         size = _lib.arxeld_move_lines(n, u8[0], *f64[:4], i64[0], f64[4], *i64[1:4], u8[1], i64[4], u8[2], u8[3],
                                       float(retract_mm), buf, cap)
         if size >= 0:
-            return buf.raw[:size]
+            return ctypes.string_at(buf, size)
         cap *= 2
