@@ -914,7 +914,9 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     want, got = (supported_starts(probe, probe_time, printed.points, order[1], nozzle.joint_radius - 1e-9,
                                   compiled=c) for c in (False, True))
     assert np.array_equal(got, want) and 50 < want.sum() < len(want) - 50
-    for c in (False, True):  # nothing printed yet, or nothing to check: one answer per start
+    for c in (False, True):  # one printed point, nothing printed yet, or nothing to check
+        one = supported_starts(probe[:1] + [0.2, 0, 0], np.ones(1), probe[:1], np.zeros(1), 0.5, compiled=c)
+        assert one.tolist() == [True]
         assert supported_starts(probe, probe_time, np.zeros((0, 3)), np.zeros(0), 0.5, compiled=c).tolist() == \
             [False] * len(probe)
         assert supported_starts(probe[:0], probe_time[:0], printed.points, order[1], 0.5, compiled=c).shape == (0,)

@@ -424,6 +424,20 @@ def test_audit_file_finds_the_floors_of_a_file_that_announces_none(tmp_path, mon
     assert [(x.kind, x.line) for x in audit_file(f, profile)[1]] == want and _held_span(made[-1]) > 70.0
 
 
+def test_a_straight_line_written_in_short_moves_is_one_stroke():
+    """Found by mutmut: collinear moves shorter than 1 mm were never merged in any test. Split
+    into strokes, a line on the bed in 0.55 mm moves would strike its own strand: each tip
+    past ρ from its move's start lies within the tip's width of the previous move's end."""
+    steps = "".join(f"G1 X{0.55 * i:.2f} Y0 Z0 E{0.02 * i:.2f} F600\n" for i in range(1, 40))
+    text = HEAD + "G0 X0 Y0 Z0\n" + steps
+    totals, findings = audit(text, load_profile(PROFILE))
+    assert findings == [] and totals.printed_mm == pytest.approx(0.55 * 39)
+    from arxeld.geometry.nozzle import merge_collinear
+
+    points = np.column_stack([np.arange(40) * 0.55, np.zeros(40), np.zeros(40)])
+    assert merge_collinear(points).tolist() == [0, 39]
+
+
 def test_audit_passes_a_clean_snippet():
     profile = load_profile(PROFILE)
     rp, findings = audit(CLEAN, profile)
