@@ -119,14 +119,19 @@ def audit(gcode: Path = typer.Argument(..., help="the G-code file to check"),
           as_json: bool = typer.Option(False, "--json", help="print the findings as JSON")) -> None:
     """Replay G-code against the nozzle model: collisions, floating strokes, positions outside
     the build volume or below a floor the file announced, each with its line number. Exit 0
-    only when clean. The file is read in blocks: memory stays flat in its length."""
+    only when clean. The file is read in blocks: memory stays flat in its length. A bar on a
+    terminal shows the bytes done (a file without floors is replayed once first: "floors")."""
     from .gcode.audit import audit_file
 
     if not gcode.is_file():
         raise ArxelError(gcode, None, "file not found", "check the path of the G-code file")
     prof = load_profile(profile, base_dir=Path.cwd(), key="--profile")
     try:
-        replayed, findings = audit_file(gcode, prof)
+        with Progress(TextColumn("{task.description:<8}"), BarColumn(), TaskProgressColumn(), TimeElapsedColumn(),
+                      console=err, transient=True, disable=not err.is_terminal) as bar:
+            task = bar.add_task("audit", total=None)
+            replayed, findings = audit_file(gcode, prof, progress=lambda step, done, size: bar.update(
+                task, completed=done, total=size, description=step))
     except UnicodeDecodeError as exc:
         raise ArxelError(gcode, f"byte {exc.start}", "not ASCII G-code", "export the G-code as plain ASCII") from None
     if as_json:

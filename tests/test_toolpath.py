@@ -417,7 +417,12 @@ def test_audit_file_finds_the_floors_of_a_file_that_announces_none(tmp_path, mon
 
     monkeypatch.setattr(audit_module, "Auditor", Kept)
     want = [(x.kind, x.line) for x in audit(text, profile)[1]]
-    got = [(x.kind, x.line) for x in audit_file(f, profile)[1]]
+    heard = []
+    got = [(x.kind, x.line) for x in audit_file(f, profile, progress=lambda *a: heard.append(a))[1]]
+    size = len(text)  # ASCII: one byte a character
+    for step in ("floors", "audit"):  # both passes report, block by block, up to the whole file
+        done = [d for s, d, n in heard if s == step and n == size]
+        assert len(done) > 5 and done == sorted(done) and done[-1] == size, step
     assert got == want and ("collision", text.count("\n")) in got
     assert len(made[-1].assumed_z) > 15 and _held_span(made[-1]) < 12.0  # a few blocks of the 80 mm tower
     monkeypatch.setattr(audit_module, "_lowest_ahead", lambda *a: None)  # without the first replay

@@ -19,6 +19,7 @@ lowest position from every 2,000th line on, and the audit forgets by those
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from .replay import Parser, Replay, replay
 __all__ = ["Auditor", "Finding", "Totals", "audit", "audit_file", "replay", "Replay"]
 
 READ_BYTES = 4 << 20  # how much of a file the audit replays at once
+Progress = Callable[[str, int, int], None]  # (step, bytes done, bytes in all)
 
 
 @dataclass
@@ -213,10 +215,11 @@ def audit(text: str, profile, limit: int = 1000, chunk: int = 2_000,
     return auditor.finish()
 
 
-def _blocks(path: Path):
-    """The file in whole lines, ``READ_BYTES`` at a time (cut after a newline). Raises
-    UnicodeDecodeError, with its offset in the file, on a non-ASCII byte."""
-    offset, tail = 0, b""
+def _blocks(path: Path, progress: Progress | None = None, step: str = ""):
+    """The file in whole lines, ``READ_BYTES`` at a time (cut after a newline), telling
+    ``progress`` (step, bytes so far, file size) after each. Raises UnicodeDecodeError, with
+    its offset in the file, on a non-ASCII byte."""
+    offset, tail, size = 0, b"", path.stat().st_size
     with open(path, "rb") as f:
         while True:
             block = f.read(READ_BYTES)
@@ -229,6 +232,8 @@ def _blocks(path: Path):
                 raise UnicodeDecodeError("ascii", exc.object, offset + exc.start, offset + exc.end, exc.reason) from None
             offset += len(whole)
             yield whole
+            if progress is not None:
+                progress(step, offset, size)
             if not block:
                 return
 
@@ -236,13 +241,13 @@ def _blocks(path: Path):
 FLOOR_LINES = 2_000  # lines per floor that audit_file finds in a file that announces none
 
 
-def _lowest_ahead(path: Path, profile) -> tuple[np.ndarray, np.ndarray] | None:
+def _lowest_ahead(path: Path, profile, progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """For a file that announces no floor in its first block: every ``FLOOR_LINES`` lines,
     the lowest position from there to the end of the file, as (line before, height) for
     ``Auditor.assume_floors`` (one replay of the file, no checks). None for a file that
     announces floors, as planned G-code does from its first lines."""
     parser, lowest = Parser.for_profile(profile), np.zeros(0)
-    for block in _blocks(path):
+    for block in _blocks(path, progress, "floors"):
         if parser.lines == 0 and (block.startswith(b"; floor ") or b"\n; floor " in block):
             return None
         rp = parser.parse(block)
@@ -254,13 +259,16 @@ def _lowest_ahead(path: Path, profile) -> tuple[np.ndarray, np.ndarray] | None:
     return np.arange(len(lowest)) * FLOOR_LINES - 1, lowest
 
 
-def audit_file(path: Path, profile, limit: int = 1000) -> tuple[Totals, list[Finding]]:
+def audit_file(path: Path, profile, limit: int = 1000,
+               progress: Progress | None = None) -> tuple[Totals, list[Finding]]:
     """``audit`` of a file, read ``READ_BYTES`` at a time, so that memory stays flat in the
     file's length (for a file without floors, after a first replay that finds them: see
-    ``_lowest_ahead``). Raises UnicodeDecodeError on a non-ASCII byte."""
+    ``_lowest_ahead``). ``progress`` hears (step, bytes done, bytes in all) after each block,
+    step "floors" for that first replay and "audit" for the audit. Raises
+    UnicodeDecodeError on a non-ASCII byte."""
     auditor = Auditor(profile, limit)
-    if (found := _lowest_ahead(path, profile)) is not None:
+    if (found := _lowest_ahead(path, profile, progress)) is not None:
         auditor.assume_floors(*found)
-    for block in _blocks(path):
+    for block in _blocks(path, progress, "audit"):
         auditor.feed(block)
     return auditor.finish()
