@@ -887,6 +887,9 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     end = start + rng.normal(0, 1.5, (120, 3))
     end[::5, :2] = start[::5, :2]  # some vertical moves: their tips are thinned first
     start[1::2] = end[::2]  # every other move starts where the one before ended: a joint
+    vertical = np.arange(8, 120, 14)  # more vertical moves, two apart from some of the others
+    end[vertical, :2] = start[vertical, :2]
+    start[vertical + 1] = end[vertical]
     tips = sample_moves(start, end)
     printed = sample_moves(start, end)
     attached = np.where(tips.move % 2 == 1, tips.move - 1, -1)
