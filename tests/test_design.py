@@ -831,10 +831,11 @@ def test_neighbour_pairs_are_every_pair_within_reach(which, ulna, box_fine):
 # Heads beside the stock ones: off centre on both axes and not a box; a triangle off to one
 # side that does not cover the cone's top disc (which the head always includes).
 ODD_HEADS = {"skewed": [[-20, 14], [12, 10], [16, -6], [0, -25], [-22, -8]], "triangle": [[2, -3], [22, 4], [6, 20]]}
+WIDE_CONE = {"cone_half_angle_deg": 60}  # wider than 45°: the cone's width per mm over the tip above 1
 
 
 @pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "numpy"])
-@pytest.mark.parametrize("name", ["anycubic-kossel", "needle", *ODD_HEADS])
+@pytest.mark.parametrize("name", ["anycubic-kossel", "needle", *ODD_HEADS, "wide-cone"])
 def test_hit_pairs_agree_with_bruteforce_on_random_points(name, compiled, tmp_path):
     """Every (tip, point) pair of random tips and points, with no exemption in play: the
     compiled search with its cells and height windows, and the k-d search with its boxes,
@@ -849,8 +850,9 @@ def test_hit_pairs_agree_with_bruteforce_on_random_points(name, compiled, tmp_pa
 
     assert kernel.available() or not compiled, "the compiled search was not built (pip install -e .)"
 
-    if name in ODD_HEADS:
-        name = str(tmp_path / write_profile(tmp_path, {"head_polygon_mm": ODD_HEADS[name]}))
+    if name in ODD_HEADS or name == "wide-cone":
+        name = str(tmp_path / write_profile(tmp_path, WIDE_CONE if name == "wide-cone" else
+                                            {"head_polygon_mm": ODD_HEADS[name]}))
     profile = load_profile(name)
     tool = bf.Tool.of(profile)
     nozzle = Nozzle.from_profile(profile)
@@ -890,6 +892,9 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     vertical = np.arange(8, 120, 14)  # more vertical moves, two apart from some of the others
     end[vertical, :2] = start[vertical, :2]
     start[vertical + 1] = end[vertical]
+    exact = np.arange(4, 120, 10)  # moves of exactly 1.5 mm, six samples' steps: no seventh sample
+    end[exact] = start[exact] + [0.9, 1.2, 0.0]
+    start[exact + 1] = end[exact]
     tips = sample_moves(start, end)
     printed = sample_moves(start, end)
     attached = np.where(tips.move % 2 == 1, tips.move - 1, -1)
@@ -928,6 +933,24 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     later = hit_pairs(nozzle, tips, printed, later_only=True, compiled=False)
     held = hit_pairs(nozzle, tips, printed, later_only=True, attached=attached, compiled=False)
     assert len(every[0]) > len(later[0]) > len(held[0])
+
+
+def test_the_planners_margin_widens_the_tip_it_plans_with():
+    """The solver plans with the tip widened by ``PLAN_MARGIN_MM`` (found by mutmut: a margin
+    that narrowed it passed every test): a point that far beside the audit's tip is hit only
+    by the planner's."""
+    from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle, Samples, hit_pairs
+
+    profile = load_profile("anycubic-kossel")
+    audit_tip, plan_tip = Nozzle.from_profile(profile), Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM)
+    side = audit_tip.tip_radius + audit_tip.strand + PLAN_MARGIN_MM / 2
+    far = np.full((1, 3), 1e4)
+    tip = Samples(np.zeros((1, 3)), np.zeros(1, int), far, far)
+    point = np.array([[side, 0.0, 0.0]])
+    printed = Samples(point, np.ones(1, int), point, point)
+    for compiled in (False, True):
+        assert len(hit_pairs(audit_tip, tip, printed, compiled=compiled)[0]) == 0
+        assert len(hit_pairs(plan_tip, tip, printed, compiled=compiled)[0]) == 1
 
 
 def test_both_searches_decide_a_point_at_a_threshold_by_the_exact_test():
