@@ -904,6 +904,11 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
         got = hit_pairs(nozzle, tips, printed, **kwargs)
         key = [np.sort(ti * len(printed.points) + qi) for ti, qi in (got, want)]
         assert len(want[0]) > 10_000 and np.array_equal(*key)
+    # Points all later than the earliest tips: the numpy search's first runs of tips meet none.
+    late = (order[0], order[1] + 20)
+    want, got = (hit_pairs(nozzle, tips, printed, later_only=True, order=late, compiled=c) for c in (False, True))
+    key = [np.sort(ti * len(printed.points) + qi) for ti, qi in (got, want)]
+    assert len(want[0]) > 1000 and np.array_equal(*key)
     # Whole moves, sampled and thinned in C: the same triples as sampling them in numpy.
     from arxeld.geometry.nozzle import move_hits
 
