@@ -930,8 +930,8 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
     for c in (False, True):  # one printed point, nothing printed yet, or nothing to check
         one = supported_starts(probe[:1] + [0.2, 0, 0], np.ones(1), probe[:1], np.zeros(1), 0.5, compiled=c)
         assert one.tolist() == [True]
-        assert supported_starts(probe, probe_time, np.zeros((0, 3)), np.zeros(0), 0.5, compiled=c).tolist() == \
-            [False] * len(probe)
+        none = supported_starts(probe, probe_time, np.zeros((0, 3)), np.zeros(0), 0.5, compiled=c)
+        assert none.dtype == bool and not none.any() and len(none) == len(probe)
         assert supported_starts(probe[:0], probe_time[:0], printed.points, order[1], 0.5, compiled=c).shape == (0,)
     # Each rule decides pairs here: without it the numpy search finds more.
     every = hit_pairs(nozzle, tips, printed, compiled=False)
