@@ -10,7 +10,8 @@ so a plan stopped this way never touches the serial loop.
 RLIMIT_AS counts address space, not resident memory, and an interpreter that has loaded
 numpy already holds far more of the first (shared libraries, reserved arenas) than of the
 second. So the limit is set to the address space held when the cap starts, plus what the
-cap leaves beyond the memory resident then: the plan may allocate that much more.
+cap leaves beyond the memory resident then, plus ``RESERVE_MB``: the plan may allocate that
+much more.
 """
 
 from __future__ import annotations
@@ -27,6 +28,13 @@ except ImportError:  # not on Linux or macOS: no cap, as before
     resource = None  # type: ignore[assignment]
 
 DEFAULT_SHARE = 0.6  # of the machine's memory, when no cap is given
+# Address space left beyond the cap for numpy's own small buffers. numpy allocates the
+# buffers of some loops with the GIL released and, when that allocation fails, raises
+# MemoryError without the GIL: the process dies of a segmentation fault instead of
+# stopping with one line. With no room at all, the first allocation past the cap was often
+# such a buffer (a 5 MB cap crashed 4 plans of a small box in 10); with 2 MB, none in 50:
+# the allocation that passes the cap is then an array's, which fails cleanly.
+RESERVE_MB = 2
 
 
 def machine_mb() -> int:
@@ -62,7 +70,7 @@ def capped(mb: int, file: str | None, key: str) -> Iterator[None]:
         yield
         return
     old = resource.getrlimit(resource.RLIMIT_AS)
-    limit = _status_bytes("VmSize") + max(mb * 2 ** 20 - _status_bytes("VmRSS"), 0)
+    limit = _status_bytes("VmSize") + max(mb * 2 ** 20 - _status_bytes("VmRSS"), 0) + RESERVE_MB * 2 ** 20
     if old[1] != resource.RLIM_INFINITY:
         limit = min(limit, old[1])
     resource.setrlimit(resource.RLIMIT_AS, (limit, old[1]))
