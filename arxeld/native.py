@@ -16,7 +16,6 @@ import warnings
 import numpy as np
 
 
-
 def _array(dtype: type) -> type:
     """An argument type for a C-ordered numpy array of ``dtype``, passed as its address.
     numpy's own ``ndpointer`` passes arrays through a ctypes cast that leaves a reference

@@ -9,9 +9,6 @@ job may still be on the bed. That fact is in SQLite, so a restart does not forge
 
 from __future__ import annotations
 
-import time
-
-from ..facts import FINAL_STATES
 from .api import HttpError
 from .events import EventBus
 from .jobs import Jobs
@@ -55,17 +52,10 @@ class JobQueue:
         self.events.publish("bed", {"clear": False, "after_job": job_id})
 
     def confirm_bed_clear(self) -> dict:
-        """Someone took the part off: the next ready job may print.
-
-        A job that has just been cancelled or stopped is still leaving the printer for a
-        few milliseconds (its end marks the bed not clear): wait for it rather than refuse.
-        """
-        deadline = time.monotonic() + 2.0
-        while (job_id := self.printer.job_id) is not None and time.monotonic() < deadline and \
-                (self.jobs.store.get(job_id) or {}).get("state") in FINAL_STATES:
-            time.sleep(0.01)
-        if self.printer.job_id is not None:
-            raise HttpError(409, f"job {self.printer.job_id} is printing; the bed is not clear")
+        """Someone took the part off: the next ready job may print (once a job that has
+        just ended has left the printer: its end marks the bed not clear)."""
+        if (job_id := self.printer.job_still_on()) is not None:
+            raise HttpError(409, f"job {job_id} is printing; the bed is not clear")
         self.jobs.store.set_meta("bed_clear", "1")
         self.events.publish("bed", {"clear": True})
         return {"bed_clear": True, "next": self.waiting()}

@@ -72,7 +72,7 @@ class Manual:
             self.printer.estop()
             return {"commands": [{"command": "M112", "replies": [], "done": True}],
                     "note": "M112 is the emergency stop: sent out of band with heaters off (as arxelctl estop)"}
-        job = self.printer.job_id
+        job = self.printer.job_still_on()
         if job is not None:
             moving = [c for c, w in zip(commands, words) if w not in QUERIES]
             if moving:

@@ -22,7 +22,7 @@ from collections import deque
 from typing import Callable
 
 from ..errors import ArxelError
-from ..facts import PRINTER_STATES
+from ..facts import FINAL_STATES, PRINTER_STATES
 from ..gcode.protocol import (JobAborted, JobFinished, LinkSettings, LinkState, Ready, StateChanged,
                               TemperatureReport)
 from ..profile import Profile
@@ -241,6 +241,17 @@ class Printer:
         """The job on the link (printing or paused), or None."""
         with self._lock:
             return self._job["id"] if self._job else None
+
+    def job_still_on(self, wait_s: float = 2.0) -> int | None:
+        """The job on the link, or None. A job whose end is already recorded (done, cancelled,
+        failed: the event is out) stays on the link for a few milliseconds more, until its end
+        is complete (``_end_job``): wait up to ``wait_s`` for it to leave rather than refuse
+        what a client sends on that event."""
+        deadline = time.monotonic() + wait_s
+        while (job_id := self.job_id) is not None and time.monotonic() < deadline and \
+                (self.jobs.store.get(job_id) or {}).get("state") in FINAL_STATES:
+            time.sleep(0.01)
+        return self.job_id
 
     def can_print(self) -> bool:
         """Whether a job may start now: a ready link and no job on it."""
