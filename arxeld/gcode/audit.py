@@ -98,7 +98,7 @@ class Auditor:
         """No position after line ``lines[i]`` is lower than ``z[i]`` (both rising), as the
         caller knows from the file itself: the audit forgets what lies out of reach from
         there on, and checks nothing against these floors."""
-        self.assumed_lines = np.concatenate([[0], lines]).astype(np.int64)
+        self.assumed_lines = np.concatenate([[np.iinfo(np.int64).min], lines]).astype(np.int64)  # sorted: -inf first
         self.assumed_z = np.concatenate([[-np.inf], z])
 
     def _floor_at(self, lines: np.ndarray) -> np.ndarray:
