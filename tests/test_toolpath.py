@@ -425,6 +425,9 @@ def test_audit_file_finds_the_floors_of_a_file_that_announces_none(tmp_path, mon
         assert len(done) > 5 and done == sorted(done) and done[-1] == size, step
     assert got == want and ("collision", text.count("\n")) in got
     assert len(made[-1].assumed_z) > 15 and _held_span(made[-1]) < 12.0  # a few blocks of the 80 mm tower
+    edge = Auditor(profile)  # a floor found for lines 2,000 on holds from line 2,000, not before
+    edge.assume_floors(np.array([-1, 1999]), np.array([1.0, 5.0]))
+    assert edge._known_floor_at(np.array([1, 1999, 2000, 10**6])).tolist() == [1.0, 1.0, 5.0, 5.0]
     monkeypatch.setattr(audit_module, "_lowest_ahead", lambda *a: None)  # without the first replay
     assert [(x.kind, x.line) for x in audit_file(f, profile)[1]] == want and _held_span(made[-1]) > 70.0
 
