@@ -279,6 +279,8 @@ def test_the_numpy_replay_reads_a_malformed_number_without_raising(monkeypatch):
     monkeypatch.setattr(text, "_lib", None)
     rp = replay("G1 X1-2 Y3 Z4\nG1 X5 Y6 Z7\n")
     assert rp.points.tolist() == [[0, 0, 0], [1, 3, 4], [5, 6, 7]] and rp.line.tolist() == [1, 2]
+    # A stray byte is not strictly formed text either (numpy 1.26's fromstring read "#" as -1).
+    assert replay("\n#G0 X2 Y0 Z1\n").points.tolist() == [[0, 0, 0], [2, 0, 1]]
 
 
 def test_the_replay_starts_at_home_and_g28_rises_before_it_moves_over():
@@ -444,6 +446,49 @@ def test_a_straight_line_written_in_short_moves_is_one_stroke():
 
     points = np.column_stack([np.arange(40) * 0.55, np.zeros(40), np.zeros(40)])
     assert merge_collinear(points).tolist() == [0, 39]
+
+
+@pytest.mark.parametrize("tail", ["", "G91\nG1 X1 Z" + "9" * 400 + "\nG1 X1 Z-" + "9" * 400 + "\n"],
+                         ids=["dip", "dip-then-nan"])
+def test_audit_file_keeps_what_a_late_dip_reaches_in_a_file_without_floors(tmp_path, monkeypatch, tail):
+    """A post, then many lines of travel high above, then a dip into the post: the floors
+    found for the high lines must come from all that follows them (a suffix minimum), or
+    the post is forgotten and the dip passes. A number too long for a double reads as
+    infinity, and a relative move of infinity less infinity lands on NaN: that position is
+    outside the build volume, and nothing printed before it is forgotten (found by a
+    helper's review: one NaN height hid every collision before it)."""
+    profile = load_profile(PROFILE)
+    travel = "".join(f"G0 X{30 + i % 20} Y{i % 2} Z20\n" for i in range(300))  # a zig-zag: a stroke a move
+    text = HEAD + "G0 X0 Y0 Z0\nG1 X0 Y0 Z5 E1 F300\nG0 X0 Y0 Z20\n" + travel + "G0 X0 Y0 Z20\nG0 X0 Y0 Z3\n" + tail
+    f = tmp_path / "dip.gcode"
+    f.write_text(text)
+    want = [(x.kind, x.line) for x in audit(text, profile)[1]]
+    # Floors every 50 lines, strokes checked 20 at a time: the travel's chunks meet the
+    # post's cell and would forget it by a floor that the dip does not lower.
+    monkeypatch.setattr(audit_module, "FLOOR_LINES", 50)
+    monkeypatch.setattr(audit_module, "Auditor", lambda profile, limit: Auditor(profile, limit, chunk=20))
+    dip = text[:text.index("G0 X0 Y0 Z3")].count("\n") + 1
+    assert ("collision", dip) in want and (("outside" in {k for k, _ in want}) == bool(tail))
+    if tail:  # the position that is not a number, on the last line, is outside too
+        assert ("outside", text.count("\n")) in want
+    assert [(x.kind, x.line) for x in audit_file(f, profile)[1]] == want
+
+
+def test_audit_file_refuses_a_file_that_changes_between_its_two_replays(tmp_path, monkeypatch):
+    profile = load_profile(PROFILE)
+    f = tmp_path / "growing.gcode"
+    f.write_text(_tower(floors=False))
+    first = audit_module._lowest_ahead
+
+    def and_then_append(*args):
+        found = first(*args)
+        with open(f, "a") as out:
+            out.write("G0 X0 Y0 Z0\n")
+        return found
+
+    monkeypatch.setattr(audit_module, "_lowest_ahead", and_then_append)
+    with pytest.raises(ArxelError, match="changed while it was audited"):
+        audit_file(f, profile)
 
 
 def test_audit_passes_a_clean_snippet():

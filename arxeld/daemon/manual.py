@@ -72,12 +72,10 @@ class Manual:
             self.printer.estop()
             return {"commands": [{"command": "M112", "replies": [], "done": True}],
                     "note": "M112 is the emergency stop: sent out of band with heaters off (as arxelctl estop)"}
-        job = self.printer.job_still_on()
-        if job is not None:
-            moving = [c for c, w in zip(commands, words) if w not in QUERIES]
-            if moving:
-                raise HttpError(409, f"job {job} is printing: {moving[0]!r} may move the printer or set a heater, "
-                                f"so it is refused until the job ends; queries go: {', '.join(sorted(QUERIES))}")
+        moving = [c for c, w in zip(commands, words) if w not in QUERIES]
+        if moving and (job := self.printer.job_still_on()) is not None:
+            raise HttpError(409, f"job {job} is printing: {moving[0]!r} may move the printer or set a heater, "
+                            f"so it is refused until the job ends; queries go: {', '.join(sorted(QUERIES))}")
         if not self._slots.acquire(blocking=False):
             raise HttpError(503, f"{CONCURRENT} console requests are already waiting for the firmware; try again")
         try:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CancelToken
+from ..errors import ArxelError, CancelToken
 from ..geometry.active import ActiveSet
 from ..geometry.nozzle import EPS_Z, Nozzle, Samples, merge_collinear, move_hits, sample_moves, supported_starts
 from .estimate import print_seconds
@@ -124,8 +124,10 @@ class Auditor:
             self.floor_z = np.concatenate([self.floor_z, z])
         moved = rp.points[1:]
         if len(moved):
+            # A number too long for a double reads as infinity, and infinity less infinity
+            # (relative moves) as NaN: no such position is inside the build volume.
             out = (np.hypot(moved[:, 0], moved[:, 1]) > m.build_radius_mm + 1e-6) | (moved[:, 2] > m.build_height_mm + 1e-6) \
-                | (moved[:, 2] < -1e-6)
+                | (moved[:, 2] < -1e-6) | ~np.isfinite(moved).all(axis=1)
             for i in np.flatnonzero(out)[:self.limit - self.counts["outside"]]:
                 self._add("outside", int(rp.line[i]), f"position {np.round(moved[i], 3).tolist()} is outside the build "
                           f"volume (radius {m.build_radius_mm:g}, height {m.build_height_mm:g} mm)")
@@ -242,19 +244,23 @@ FLOOR_LINES = 2_000  # lines per floor that audit_file finds in a file that anno
 
 
 def _lowest_ahead(path: Path, profile, progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """For a file that announces no floor in its first block: every ``FLOOR_LINES`` lines,
-    the lowest position from there to the end of the file, as (line before, height) for
-    ``Auditor.assume_floors`` (one replay of the file, no checks). None for a file that
-    announces floors, as planned G-code does from its first lines."""
+    """For a file whose first block announces no floor (no ``; floor Z`` that reads as one):
+    every ``FLOOR_LINES`` lines, the lowest position from there to the end of the file, as
+    (line before, height) for ``Auditor.assume_floors`` (one replay of the file, no checks).
+    None for a file that announces floors, as planned G-code does from its first lines."""
     parser, lowest = Parser.for_profile(profile), np.zeros(0)
     for block in _blocks(path, progress, "floors"):
-        if parser.lines == 0 and (block.startswith(b"; floor ") or b"\n; floor " in block):
-            return None
+        first = parser.lines == 0
         rp = parser.parse(block)
+        if first and len(rp.floors):
+            return None
         group = rp.line // FLOOR_LINES  # each move's group of lines, and its lower end
         if len(group):
+            low = np.minimum(rp.points[:-1, 2], rp.points[1:, 2])
             lowest = np.concatenate([lowest, np.full(int(group[-1]) + 1 - len(lowest), np.inf)])
-            np.minimum.at(lowest, group, np.minimum(rp.points[:-1, 2], rp.points[1:, 2]))
+            # A position that is not a number (see Auditor._take) could be anywhere: nothing
+            # printed before it is forgotten.
+            np.minimum.at(lowest, group, np.where(np.isnan(low), -np.inf, low))
     lowest = np.minimum.accumulate(lowest[::-1])[::-1]
     return np.arange(len(lowest)) * FLOOR_LINES - 1, lowest
 
@@ -267,8 +273,13 @@ def audit_file(path: Path, profile, limit: int = 1000,
     step "floors" for that first replay and "audit" for the audit. Raises
     UnicodeDecodeError on a non-ASCII byte."""
     auditor = Auditor(profile, limit)
+    before = path.stat()
     if (found := _lowest_ahead(path, profile, progress)) is not None:
         auditor.assume_floors(*found)
     for block in _blocks(path, progress, "audit"):
         auditor.feed(block)
+    after = path.stat()
+    if found is not None and (before.st_size, before.st_mtime_ns) != (after.st_size, after.st_mtime_ns):
+        raise ArxelError(path, None, "the file changed while it was audited (its floors were found in the first "
+                         "replay)", "audit it again once it is written")
     return auditor.finish()

@@ -31,6 +31,8 @@ _LETTER[ord("A"):ord("Z") + 1] = True
 _NUMBER = np.zeros(256, bool)
 _NUMBER[[ord(c) for c in "0123456789.+-"]] = True
 _TO_SPACE = bytes(32 if (65 <= i <= 90 or i in (9, 10, 13)) else i for i in range(256))
+_STRICT = _LETTER | _NUMBER  # the bytes of strictly formed text, with blanks and line ends
+_STRICT[[9, 10, 13, 32]] = True
 _COMMENT = re.compile(rb";[^\n]*")
 _TOKEN = re.compile(rb"([A-Z])[ \t]*([-+]?\d*\.?\d+)|\n")
 _FLOOR = re.compile(rb"; floor ([-+]?\d*\.?\d+)")
@@ -63,11 +65,14 @@ def _tokens(raw: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     letters = np.flatnonzero(_LETTER[b])
     number = _NUMBER[b]
     starts = np.flatnonzero(number & ~np.concatenate([[False], number[:-1]]))
+    # Strict: every letter directly followed by a number, and no other byte than those and
+    # blanks (numpy 1.26's fromstring reads a stray "#" as -1, and only warns).
     strict = len(starts) == len(letters) and (len(letters) == 0 or (letters[-1] + 1 < len(b) and np.array_equal(
-        letters + 1, starts)))
+        letters + 1, starts))) and bool(_STRICT[b].all())
     if strict:
         # A malformed number ("X1-2") ends the parse early with a DeprecationWarning, or with
-        # a ValueError in newer numpy: either way the expression below reads the chunk.
+        # a ValueError in numpy 2: either way the count differs, and the expression below
+        # reads the chunk.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             try:
@@ -171,7 +176,8 @@ class Parser:
             return Replay(start[None], np.zeros(0, bool), np.zeros(0, np.int64), floors=floors)
         code, cmd_line = code[keep], line[keep] + first_line + 1
         words = {k: v[keep] for k, v in words.items()}
-        return self._run(code, cmd_line, words, start, floors)
+        with np.errstate(invalid="ignore", over="ignore"):  # a number too long for a double is infinite
+            return self._run(code, cmd_line, words, start, floors)
 
     def _run(self, code: np.ndarray, cmd_line: np.ndarray, words: dict, start: np.ndarray, floors: np.ndarray) -> Replay:
         # G28 is two rows: up to the homed height, then over to the homed position.

@@ -145,8 +145,9 @@ def merge_collinear(points: np.ndarray, extruding: np.ndarray | None = None) -> 
     changes nothing the nozzle can hit.
     """
     seg = np.diff(points, axis=0)
-    unit = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
-    same = np.einsum("ij,ij->i", unit[1:], unit[:-1]) > 1 - 1e-9
+    with np.errstate(invalid="ignore"):  # a move to or from a position that is not a number is a stroke alone
+        unit = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
+        same = np.einsum("ij,ij->i", unit[1:], unit[:-1]) > 1 - 1e-9
     if extruding is not None:
         same &= extruding[1:] == extruding[:-1]
     return np.concatenate([[0], np.flatnonzero(~same) + 1, [len(points) - 1]])
