@@ -474,6 +474,17 @@ def test_audit_file_keeps_what_a_late_dip_reaches_in_a_file_without_floors(tmp_p
     assert [(x.kind, x.line) for x in audit_file(f, profile)[1]] == want
 
 
+def test_a_comment_that_starts_like_a_floor_is_no_floor(tmp_path):
+    """Only a ``; floor Z`` that reads as a floor makes a file one that announces its floors;
+    a header such as ``; floor plan`` leaves it to the first replay."""
+    profile = load_profile(PROFILE)
+    f = tmp_path / "other.gcode"
+    f.write_text("; floor plan: the part's footprint\n" + _tower(floors=False))
+    assert audit_module._lowest_ahead(f, profile) is not None
+    f.write_text(_tower(floors=True))
+    assert audit_module._lowest_ahead(f, profile) is None
+
+
 def test_audit_file_refuses_a_file_that_changes_between_its_two_replays(tmp_path, monkeypatch):
     profile = load_profile(PROFILE)
     f = tmp_path / "growing.gcode"
