@@ -29,7 +29,7 @@ from ..errors import ArxelError, CancelToken
 from ..geometry.active import ActiveSet
 from ..geometry.nozzle import EPS_Z, Nozzle, Samples, merge_collinear, move_hits, sample_moves, supported_starts
 from .estimate import print_seconds
-from .replay import Parser, Replay, replay
+from .replay import Parser, Replay, _floors, replay
 
 __all__ = ["Auditor", "Finding", "Totals", "audit", "audit_file", "replay", "Replay"]
 
@@ -169,7 +169,7 @@ class Auditor:
                 self.cancel.check()
             b = min(a + self.chunk, n)
             mine = a + np.flatnonzero(s_ext[a:b])
-            made = sample_moves(s_start[mine], s_end[mine], first_move=0)  # the points the printing strokes print
+            made = sample_moves(s_start[mine], s_end[mine])  # the points the printing strokes print
             seq = self.printed_samples + np.arange(len(made.move))
             self.printed_samples += len(made.move)
             new_tags = np.column_stack([first + mine[made.move], s_line[mine[made.move]], seq])
@@ -250,10 +250,9 @@ def _lowest_ahead(path: Path, profile, progress: Progress | None = None) -> tupl
     None for a file that announces floors, as planned G-code does from its first lines."""
     parser, lowest = Parser.for_profile(profile), np.zeros(0)
     for block in _blocks(path, progress, "floors"):
-        first = parser.lines == 0
-        rp = parser.parse(block)
-        if first and len(rp.floors):
+        if parser.lines == 0 and len(_floors(block, 0)):  # planned G-code: no need to replay its first block twice
             return None
+        rp = parser.parse(block)
         group = rp.line // FLOOR_LINES  # each move's group of lines, and its lower end
         if len(group):
             low = np.minimum(rp.points[:-1, 2], rp.points[1:, 2])

@@ -117,5 +117,5 @@ def move_hits(nozzle, above: float, starts: np.ndarray, ends: np.ndarray, time: 
     args = (model, poly, n_poly, int(later_only), _f64(starts, n, 3), _f64(ends, n, 3), _f64(time, n),
             att.ctypes.data if att is not None else None, n, float(step), _f64(points, m, 3), _f64(p_time, m),
             _i64(p_move, m), m)
-    mi, ki, qi = _collect(lambda *out: _lib.arxeld_move_hits(*args, *out), 3, max(1024, len(starts)))
+    mi, ki, qi = _collect(lambda *out: _lib.arxeld_move_hits(*args, *out), 3, max(1024, n))
     return mi, ki, qi
