@@ -485,6 +485,22 @@ def test_job_progress_counts_lines_in_flight_and_due_for_resend_as_not_acknowled
     assert host.job_progress() == (1, len(first))  # the rejected line's ok freed bytes, not the line
 
 
+def test_job_progress_counts_this_jobs_lines_only():
+    """The daemon keeps one link for job after job: the second job's progress is its own
+    lines (it counted the first job's too, and the page showed a second job 783 % printed)."""
+    host = ready_host()
+    now = 0.0
+    for job in (["G1 X%d" % i for i in range(12)], ["G1 Y1", "G1 Y2"]):
+        host.start_job(job, now)
+        finished = False
+        while not finished:
+            now += 0.01
+            out = host.data_to_send(now)
+            # A temperature with each ok: the M105 sent after the last line proves it ran.
+            finished = any(isinstance(e, JobFinished) for e in host.receive_data(TEMP_OK * len(sent_lines(out)), now))
+        assert host.job_progress() == (len(job), len(job))
+
+
 @pytest.mark.parametrize("parser", [True, False])
 def test_m108_and_m410_go_out_of_band_only_with_the_emergency_parser(parser):
     host = HostProtocol(LinkSettings(slow_start=False))

@@ -166,6 +166,8 @@ def test_upload_prints_to_100_percent_then_the_bed_is_confirmed_and_the_next_job
     page.click("#bed-clear-button")
     page.wait_for_selector(f'#history td:has-text("#{waiting} second.gcode")', timeout=60_000)
     assert h.job_lines()[-6:] == ["M117 second"] + moves(5).splitlines()
+    # The second job on the same link counts its own lines (it showed 783 %: the first's too).
+    assert page.inner_text(f'#history tr:has-text("#{waiting} ") td:nth-child(3)') == "100 %"
 
 
 def test_pause_resume_and_emergency_stop_from_the_page(host, page, tmp_path):

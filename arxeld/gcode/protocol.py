@@ -152,7 +152,7 @@ class LinkStats:
     timeouts: int = 0
     pokes: int = 0  # M105 sent to find out which lines are done after a silence or 'wait'
     oks: int = 0
-    job_lines_sent: int = 0  # distinct job lines put on the wire
+    job_lines_sent: int = 0  # distinct lines of the current (or last) job put on the wire: a job's progress
     line_errors: int = 0  # "Error:" replies about a bad line (checksum, line number, ...)
     backoffs: int = 0  # times a line error or a resend request closed the window to one line
 
@@ -273,6 +273,7 @@ class HostProtocol:
         self._job = (c for c in (L.clean(x) for x in commands) if c)
         self._job_peek = None
         self._job_count = 0
+        self.stats.job_lines_sent = 0  # the daemon keeps one link for job after job
         self.abort_reason = None
         self._transition("start_job")
         self._t_rx = max(self._t_rx, now)
