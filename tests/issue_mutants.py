@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Issue 13's list of changes that no test used to notice (and issue 16's G-code that holds the
-whole path): apply each, run the test meant to catch it, and restore. Prints killed/survived
-per mutant. A mutant of the numpy search runs its test with the compiled one switched off
-(NUMPY); a mutant of the C file is compiled in place for its test, and the original after."""
+whole path, and columns printed unchecked): apply each, run the test meant to catch it, and
+restore. Prints killed/survived per mutant. A mutant of the numpy search runs its test with
+the compiled one switched off (NUMPY); a mutant of the C file is compiled in place for its
+test, and the original after."""
 import importlib.util, os, subprocess, sys, sysconfig
 from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,6 +69,12 @@ M = [
   "                                                                   (e_tips, e_tip_time, c, c_time, False)):",
   "                                                                   )[:1]:",
   "tests/test_design.py::test_pair_tables_agree_with_brute_force"),
+ ("every leaf a column, unchecked", "arxeld/design/columns.py",
+  "    return (pieces > 1) & ~struck", "    return pieces > 1",
+  "tests/test_columns.py::test_columns_cut_the_travel_and_print_clean"),
+ ("columns: upper pieces between never checked", "arxeld/design/columns.py",
+  "        struck[leaf[x[(y > first[leaf[x]]) & (leaf[y] != leaf[x])]]] = True", "        pass",
+  "tests/test_columns.py::test_columns_cut_the_travel_and_print_clean"),
 ]
 only = sys.argv[1:]
 for name, path, old, new, test, *env in M:

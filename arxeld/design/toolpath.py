@@ -2,12 +2,15 @@
 
 Leaves are taken with their placed commanded strokes (``wire.LeafStrokes``, from the same
 templates the solver proved), piece by piece in print order (slab by slab, see
-``wire.Templates``), the object centred on the bed at the delta's origin with its lowest
-floor on the bed. Before each piece the nozzle retracts (beyond the profile's minimum
-travel), rises, moves over and comes straight down: only ``clearance_mm`` off the exit and
-onto the entry where the straight move between clears what is printed (``travel.heights``),
-else above everything printed so far. The solver checked the piece's entry, the lowest
-point of that descent; the audit checks the whole travel.
+``wire.Templates``; where a floor may stand beside the tip whole, a leaf's pieces one
+after another wherever nothing between them in slab order comes near, ``columns``), the
+object centred on the bed at the delta's origin with its lowest floor on the bed. Before
+each piece that does not go on from its leaf's last one the nozzle retracts (beyond the
+profile's minimum travel), rises, moves over and comes straight down: only
+``clearance_mm`` off the exit and onto the entry where the straight move between clears
+what is printed (``travel.heights``), else above everything printed so far. The solver
+checked the piece's entry, the lowest point of that descent; the audit checks the whole
+travel.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 from ..gcode import text
 from ..gcode.replay import replay
 from ..geometry.nozzle import PLAN_MARGIN_MM, Nozzle
-from . import travel
+from . import columns, travel
 from .grammar import KINDS
 from .solver import Layout
 from .wire import BOTTOM, FLAT, LeafStrokes, Templates
@@ -50,8 +53,9 @@ class Toolpath:
 class Pieces:
     """The path in print order, one row per piece, not per move: a travel block before every
     piece (up from the last exit, over, straight down onto the entry; the first only over and
-    down), then the piece's strokes, read from the leaves' placed strokes (``LeafStrokes``,
-    kept on the grid) when a run of moves is asked for (``moves``). So the G-code can be
+    down; none before a piece of a column, ``joined``), then the piece's strokes, read from
+    the leaves' placed strokes (``LeafStrokes``, kept on the grid) when a run of moves is
+    asked for (``moves``). So the G-code can be
     made a run of moves at a time, and the stage holds the pieces, never the whole path's
     moves (about 60 bytes a piece against 50 a move, some eight moves a piece)."""
 
@@ -66,11 +70,13 @@ class Pieces:
     long: np.ndarray  # (k,) bool: that travel is long enough to retract before it
     out: np.ndarray  # (k + 1,) index of each piece's first move; out[-1] moves in all
     lowest: np.ndarray  # (k + 1,) the lowest position of the moves from piece p on (inf after the last)
+    joined: np.ndarray  # (k,) bool: the piece goes on from the one before, its column's, with no travel
 
     @classmethod
     def of(cls, grid, profile) -> "Pieces":
         """Plan the pieces in print order: slab by slab, in each slab the leaves in solved order,
-        and the height of every travel (``travel.heights``). Arrays over pieces, the leaves'
+        the leaves that may print as columns each at its first piece (``columns.order``), and the
+        height of every travel (``travel.heights``). Arrays over pieces, the leaves'
         segments a batch of pieces at a time; no loop over leaves or moves."""
         wire, clearance = profile.wire, profile.nozzle.clearance_mm
         templates = Templates.of(grid, profile)
@@ -79,7 +85,7 @@ class Pieces:
         if n == 0:
             none = np.zeros(0, np.int64)
             return cls(st, np.zeros(3), none, none, none, none.astype(np.int32), np.zeros(0), np.zeros(0),
-                       np.zeros(0, bool), np.zeros(1, np.int64), np.full(1, np.inf))
+                       np.zeros(0, bool), np.zeros(1, np.int64), np.full(1, np.inf), np.zeros(0, bool))
         sizes = grid.leaf_sizes()[:, None]
         corners = grid.leaf_ijk() * sizes  # the offset follows the cubes, not the strokes
         lo, hi = corners.min(axis=0), (corners + sizes).max(axis=0)
@@ -98,14 +104,23 @@ class Pieces:
         keep = at < len(run_key)
         keep[keep] = run_key[at[keep]] == (pos_p * span + local_p)[keep]
         pos_p, local_p, at = pos_p[keep], local_p[keep].astype(np.int32), at[keep]
+        floor_p = layout.base_ijk[leaf_p[keep], 2]
         s_lo = run_lo[at]
         seg_n = np.append(run_lo, len(st.kind))[at + 1] - s_lo
         first_pt = s_lo + pos_p
         del run_lo, run_leaf, run_piece, run_key, at, s_lo, keep, position, leaf_p
-        entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
         k = len(pos_p)
         path = cls(st, offset, first_pt, seg_n, pos_p, local_p, np.zeros(k), np.zeros(k), np.zeros(k, bool),
-                   np.zeros(k + 1, np.int64), np.full(k + 1, np.inf))
+                   np.zeros(k + 1, np.int64), np.full(k + 1, np.inf), np.zeros(k, bool))
+        nozzle = Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM)
+        # Under a head lower than the floor, any later neighbour strikes a column: not tried.
+        if grid.resolution_mm <= profile.tallest_beside_tip_mm and (local_p > 0).any():
+            by, path.joined = columns.order(pos_p, local_p, floor_p, path.segments, nozzle)
+            for name in ("first_pt", "seg_n", "pos", "local"):
+                setattr(path, name, getattr(path, name)[by])
+        first_pt, seg_n = path.first_pt, path.seg_n
+        del floor_p
+        entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
         # The highest and lowest stroke end of each piece, a batch of pieces at a time.
         top, low = np.empty(k), np.empty(k)
         for p0 in range(0, k, PIECES_PER_BATCH):
@@ -116,9 +131,9 @@ class Pieces:
             low[p0:p1] = np.minimum.reduceat(b[:, 2], starts)
         lift = np.maximum(0.0, np.concatenate([[0.0], np.maximum.accumulate(top)[:-1]])) + clearance
         del top
-        rise, arrive = travel.heights(exit_, entry, lift, path.segments, clearance,
-                                      Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM))
+        rise, arrive = travel.heights(exit_, entry, lift, path.segments, clearance, nozzle)
         hops = path.hops(0, k)
+        rise[path.joined] = arrive[path.joined] = entry[path.joined, 2]  # no travel: the strand goes on
         dist = np.abs(rise[1:] - exit_[:-1, 2]) + np.linalg.norm(
             np.column_stack([entry[1:, :2], arrive[1:]]) - np.column_stack([exit_[:-1, :2], rise[1:]]), axis=1) \
             + np.abs(arrive[1:] - entry[1:, 2])
@@ -128,6 +143,7 @@ class Pieces:
         # The lowest move of each piece: its travel's heights, its entry, its strokes' ends.
         own = np.minimum(np.minimum(arrive, entry[:, 2]), low)
         own[1:] = np.minimum(own[1:], rise[1:])
+        own[path.joined] = low[path.joined]  # no travel: its strokes alone
         path.lowest[:-1] = np.minimum.accumulate(own[::-1])[::-1]
         return path
 
@@ -135,10 +151,15 @@ class Pieces:
         """Moves in the whole path."""
         return int(self.out[-1])
 
+    @property
+    def column_count(self) -> int:
+        """Leaves printed as columns (their pieces one strand, ``columns``)."""
+        return len(np.unique(self.pos[self.joined]))
+
     def hops(self, p0: int, p1: int) -> np.ndarray:
         """Travel moves before each of pieces p0 .. p1 - 1: three, two before the first (it
-        starts above the first entry)."""
-        hops = np.full(p1 - p0, 3)
+        starts above the first entry), none before a piece that goes on from the one before."""
+        hops = np.where(self.joined[p0:p1], 0, 3)
         if p0 == 0 and p1 > 0:
             hops[0] = 2
         return hops
@@ -195,10 +216,11 @@ class Pieces:
         retract, pre, post = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
         leaf_at, piece_at = np.full(m, -1, dtype=np.int32), np.full(m, -1, dtype=np.int32)
         # Travel: up from the last exit, over, straight down onto the entry.
-        entry = st.points[self.first_pt[p0:p1]] + offset
-        last = out[:-1] + hops - 1
+        moved = np.flatnonzero(hops > 0)
+        entry = st.points[self.first_pt[p0:p1][moved]] + offset
+        last = out[:-1][moved] + hops[moved] - 1
         points[last] = entry
-        points[last - 1] = np.column_stack([entry[:, :2], self.arrive[p0:p1]])
+        points[last - 1] = np.column_stack([entry[:, :2], self.arrive[p0:p1][moved]])
         t3 = np.flatnonzero(hops == 3)
         before = p0 + t3 - 1  # the piece whose exit each of these travels leaves
         exit_ = st.points[self.first_pt[before] + self.seg_n[before]] + offset

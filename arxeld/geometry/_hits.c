@@ -40,6 +40,7 @@ typedef struct {
     const double *pts;       /* (m, 3), sorted by cell, then by height */
     const double *time;      /* (m) */
     const int64_t *move;     /* (m) */
+    const int64_t *group;    /* (m), or NULL: a tip never meets a point of its own group */
     const int64_t *start;    /* (nx * ny + 1): each cell's first point */
     const double *top;       /* (nx * ny): each cell's highest point */
     int64_t nx, ny;
@@ -97,7 +98,7 @@ static int64_t clamp(double v, int64_t n) { return !(v >= 0) ? 0 : (v >= (double
 typedef struct {
     const double *p, *start, *end;
     double time;
-    int64_t attached, id, k;
+    int64_t attached, id, k, group;
 } Tip;
 
 typedef struct {
@@ -155,8 +156,9 @@ static void sort_keys(Key *a, Key *tmp, int64_t n) {
 
 /* Sort the printed points into square cells of the plane (a counting sort), and by height
  * within each cell. Returns 0, or -1 when memory ran out. */
-static int build_grid(Grid *g, const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m,
-                      double cell, int64_t **perm_out, double **pts_out, double **time_out, int64_t **move_out) {
+static int build_grid(Grid *g, const double *raw, const double *raw_time, const int64_t *raw_move,
+                      const int64_t *raw_group, int64_t m, double cell, int64_t **perm_out, double **pts_out,
+                      double **time_out, int64_t **move_out, int64_t **group_out) {
     double x0 = raw[0], y0 = raw[1], x1 = raw[0], y1 = raw[1];
     for (int64_t j = 1; j < m; j++) {
         double x = raw[3 * j], y = raw[3 * j + 1];
@@ -184,9 +186,10 @@ static int build_grid(Grid *g, const double *raw, const double *raw_time, const 
     int64_t *perm = malloc((size_t)m * sizeof(int64_t)), *move = malloc((size_t)m * sizeof(int64_t));
     int64_t *fill = malloc((size_t)nc * sizeof(int64_t));  /* each cell's next free slot */
     double *pts = malloc((size_t)m * 3 * sizeof(double)), *time = malloc((size_t)m * sizeof(double));
-    if (!start || !top || !key || !keys || !tmp || !perm || !move || !fill || !pts || !time) {
+    int64_t *group = raw_group ? malloc((size_t)m * sizeof(int64_t)) : NULL;
+    if (!start || !top || !key || !keys || !tmp || !perm || !move || !fill || !pts || !time || (raw_group && !group)) {
         free(start), free(top), free(key), free(keys), free(tmp), free(perm), free(move), free(fill), free(pts);
-        free(time);
+        free(time), free(group);
         return -1;
     }
     for (int64_t j = 0; j < m; j++) {
@@ -208,19 +211,21 @@ static int build_grid(Grid *g, const double *raw, const double *raw_time, const 
     for (int64_t o = 0; o < m; o++) {
         int64_t j = keys[o].at;
         perm[o] = j, move[o] = raw_move[j], time[o] = raw_time[j];
+        if (group)
+            group[o] = raw_group[j];
         memcpy(pts + 3 * o, raw + 3 * j, 3 * sizeof(double));
     }
     free(key), free(keys), free(tmp), free(fill);
-    g->pts = pts, g->time = time, g->move = move, g->start = start, g->top = top;
+    g->pts = pts, g->time = time, g->move = move, g->group = group, g->start = start, g->top = top;
     g->nx = nx, g->ny = ny, g->x0 = x0, g->y0 = y0, g->cell = cell;
-    *perm_out = perm, *pts_out = pts, *time_out = time, *move_out = move;
+    *perm_out = perm, *pts_out = pts, *time_out = time, *move_out = move, *group_out = group;
     return 0;
 }
 
 typedef struct {
     Model model;
     Grid grid;
-    int64_t *perm, *move;
+    int64_t *perm, *move, *group;
     double *pts, *time;
     double *reach_top[2];  /* window_top for the cone's box and for the head's */
 } Search;
@@ -257,6 +262,8 @@ static void search_tip(const Search *s, const Tip *t, Out *out) {
                         break;
                     if (mo->later_only && !(g->time[j] < t->time))
                         continue;  /* printed later: first, as it is the cheapest test */
+                    if (g->group && g->group[j] == t->group)
+                        continue;
                     double dz = q[2] - p[2];
                     double dx = q[0] - p[0], dy = q[1] - p[1];
                     int hit = part ? (dz > mo->cone_length && under_head(mo, dx, dy))
@@ -312,17 +319,20 @@ static double *window_top(const Grid *g, double x0, double y0, double x1, double
 }
 
 static void close_search(Search *s) {
-    free(s->perm), free(s->pts), free(s->time), free(s->move), free((void *)s->grid.start), free((void *)s->grid.top);
+    free(s->perm), free(s->pts), free(s->time), free(s->move), free(s->group), free((void *)s->grid.start);
+    free((void *)s->grid.top);
     free(s->reach_top[0]), free(s->reach_top[1]);
 }
 
 static int open_search(Search *s, const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
-                       const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m) {
+                       const double *raw, const double *raw_time, const int64_t *raw_move, const int64_t *raw_group,
+                       int64_t m) {
     Model md = {model_d[0], model_d[1], model_d[2], model_d[3], model_d[4], model_d[5],
                 {model_d[6], model_d[7], model_d[8], model_d[9]}, poly, n_poly, later_only};
     s->model = md;
     s->reach_top[0] = s->reach_top[1] = NULL;
-    if (build_grid(&s->grid, raw, raw_time, raw_move, m, model_d[10], &s->perm, &s->pts, &s->time, &s->move))
+    if (build_grid(&s->grid, raw, raw_time, raw_move, raw_group, m, model_d[10], &s->perm, &s->pts, &s->time,
+                   &s->move, &s->group))
         return -1;
     double r = md.reach;
     s->reach_top[0] = window_top(&s->grid, -r, -r, r, r);
@@ -345,11 +355,11 @@ int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_po
     if (n_tip == 0 || m == 0)
         return 0;
     Search s;
-    if (open_search(&s, model_d, poly, n_poly, later_only, raw, raw_time, raw_move, m))
+    if (open_search(&s, model_d, poly, n_poly, later_only, raw, raw_time, raw_move, NULL, m))
         return -1;
     Out out = {out_t, NULL, out_q, cap, 0};
     for (int64_t i = 0; i < n_tip; i++) {
-        Tip t = {tip + 3 * i, t_start + 3 * i, t_end + 3 * i, t_time[i], attached ? attached[i] : NONE, i, 0};
+        Tip t = {tip + 3 * i, t_start + 3 * i, t_end + 3 * i, t_time[i], attached ? attached[i] : NONE, i, 0, 0};
         search_tip(&s, &t, &out);
     }
     close_search(&s);
@@ -359,16 +369,18 @@ int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_po
 /* The same search for whole moves, sampled here as nozzle.sample_moves samples them (every
  * `step` mm or less, both ends included) and thinned as nozzle._lowest_on_verticals thins
  * them: of a vertical move, only the lowest position within ρ of its start and the lowest
- * beyond. Writes (move, sample, point) triples; `attached` may be NULL. */
+ * beyond. Writes (move, sample, point) triples; `attached` may be NULL, and so may `m_group` and
+ * `raw_group` (both or neither): a move never meets a point of its own group. */
 int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
                          const double *m_start, const double *m_end, const double *m_time, const int64_t *attached,
-                         int64_t n_move, double step,
-                         const double *raw, const double *raw_time, const int64_t *raw_move, int64_t m,
+                         const int64_t *m_group, int64_t n_move, double step,
+                         const double *raw, const double *raw_time, const int64_t *raw_move,
+                         const int64_t *raw_group, int64_t m,
                          int64_t *out_s, int64_t *out_k, int64_t *out_q, int64_t cap) {
     if (n_move == 0 || m == 0)
         return 0;
     Search s;
-    if (open_search(&s, model_d, poly, n_poly, later_only, raw, raw_time, raw_move, m))
+    if (open_search(&s, model_d, poly, n_poly, later_only, raw, raw_time, raw_move, m_group ? raw_group : NULL, m))
         return -1;
     Out out = {out_s, out_k, out_q, cap, 0};
     for (int64_t i = 0; i < n_move; i++) {
@@ -382,7 +394,8 @@ int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_po
         int vertical = hypot(d[0], d[1]) < 1e-9;
         double p[3], low[2][3];
         int64_t low_k[2] = {-1, -1};
-        Tip t = {p, a, b, m_time[i], attached ? attached[i] : NONE, i, 0};
+        int64_t group = m_group ? m_group[i] : 0;
+        Tip t = {p, a, b, m_time[i], attached ? attached[i] : NONE, i, 0, group};
         for (int64_t k = 0; k < count; k++) {
             double f = (double)k / (double)(count - 1);
             for (int c = 0; c < 3; c++)
@@ -399,7 +412,7 @@ int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_po
         }
         for (int g = 0; g < 2 && vertical; g++) {
             if (low_k[g] >= 0) {
-                Tip lowest = {low[g], a, b, m_time[i], attached ? attached[i] : NONE, i, low_k[g]};
+                Tip lowest = {low[g], a, b, m_time[i], attached ? attached[i] : NONE, i, low_k[g], group};
                 search_tip(&s, &lowest, &out);
             }
         }
@@ -439,10 +452,10 @@ int64_t arxeld_supported(const double *starts, const double *s_time, int64_t n_s
         }
     }
     Grid g;
-    int64_t *perm, *move;
+    int64_t *perm, *move, *group;
     double *pts, *time;
-    int failed = n > 0 && build_grid(&g, near, near_time, near_move, n, radius > 0.05 ? radius : 0.05, &perm, &pts,
-                                     &time, &move);
+    int failed = n > 0 && build_grid(&g, near, near_time, near_move, NULL, n, radius > 0.05 ? radius : 0.05, &perm,
+                                     &pts, &time, &move, &group);
     free(near), free(near_time), free(near_move);
     if (failed)
         return -1;

@@ -28,8 +28,8 @@ _i64, _ptr = ctypes.c_int64, ctypes.c_void_p
 _lib = load("arxeld.geometry._hits", {
     "arxeld_hit_pairs": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, F64, _ptr, _i64, F64, F64, I64, _i64, I64, I64,
                                 _i64]),
-    "arxeld_move_hits": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, _ptr, _i64, ctypes.c_double, F64, F64, I64,
-                                _i64, I64, I64, I64, _i64]),
+    "arxeld_move_hits": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, _ptr, _ptr, _i64, ctypes.c_double, F64, F64,
+                                I64, _ptr, _i64, I64, I64, I64, _i64]),
     "arxeld_supported": (_i64, [F64, F64, _i64, F64, F64, _i64, ctypes.c_double, U8]),
 }, "collision search")
 
@@ -108,14 +108,18 @@ def search(nozzle, above: float, tips: np.ndarray, t_start: np.ndarray, t_end: n
 
 def move_hits(nozzle, above: float, starts: np.ndarray, ends: np.ndarray, time: np.ndarray,
               attached: np.ndarray | None, step: float, points: np.ndarray, p_time: np.ndarray,
-              p_move: np.ndarray, later_only: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              p_move: np.ndarray, later_only: bool,
+              groups: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``search`` for whole moves, sampled and thinned in C as ``nozzle.move_hits`` says:
-    (move, sample, point) index triples."""
+    (move, sample, point) index triples; with ``groups`` (per move, per point), never a
+    move and a point of one group."""
     model, poly, n_poly = _model(nozzle, above)
     n, m = len(starts), len(points)
     att = _i64(attached, n) if attached is not None else None
+    g_move, g_point = (_i64(groups[0], n), _i64(groups[1], m)) if groups is not None else (None, None)
     args = (model, poly, n_poly, int(later_only), _f64(starts, n, 3), _f64(ends, n, 3), _f64(time, n),
-            att.ctypes.data if att is not None else None, n, float(step), _f64(points, m, 3), _f64(p_time, m),
-            _i64(p_move, m), m)
+            att.ctypes.data if att is not None else None, g_move.ctypes.data if g_move is not None else None,
+            n, float(step), _f64(points, m, 3), _f64(p_time, m), _i64(p_move, m),
+            g_point.ctypes.data if g_point is not None else None, m)
     mi, ki, qi = _collect(lambda *out: _lib.arxeld_move_hits(*args, *out), 3, max(1024, n))
     return mi, ki, qi

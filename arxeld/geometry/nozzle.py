@@ -304,21 +304,27 @@ def hit_pairs(nozzle: Nozzle, tips: Samples, printed: Samples, attached: np.ndar
 
 def move_hits(nozzle: Nozzle, starts: np.ndarray, ends: np.ndarray, time: np.ndarray, printed: Samples,
               printed_time: np.ndarray, attached: np.ndarray | None = None, later_only: bool = True,
-              compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              compiled: bool = True,
+              groups: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``hit_pairs`` for the moves ``starts[i] -> ends[i]``, sampled by ``sample_moves``:
     (move, sample, printed point) index triples, sample ``k`` of move ``i`` being
     ``sample_moves`` position ``k`` along it. ``time[i]`` is move ``i``'s time against
     ``printed_time`` (with ``later_only``, a move meets only points of an earlier time), and
-    ``attached[i]`` the printed move whose strand it leaves (or -1). Compiled, the samples are
-    never made: the C search walks each move's positions itself."""
+    ``attached[i]`` the printed move whose strand it leaves (or -1). With ``groups`` (one per
+    move, one per printed point) a move never meets a point of its own group: a search of
+    many parts at once, each against the others only. Compiled, the samples are never made:
+    the C search walks each move's positions itself (and skips a group's points unseen)."""
     if compiled and kernel.available():
         return kernel.move_hits(nozzle, EPS_Z - nozzle.strand, starts, ends, time, attached, STEP_MM,
-                                printed.points, printed_time, printed.move, later_only)
+                                printed.points, printed_time, printed.move, later_only, groups)
     tips = sample_moves(starts, ends)
     ti, qi = hit_pairs(nozzle, tips, printed, attached=None if attached is None else attached[tips.move],
                        later_only=later_only, order=(np.asarray(time, np.float64)[tips.move], printed_time),
                        compiled=False)
     move = tips.move[ti]
+    if groups is not None:
+        other = np.asarray(groups[0])[move] != np.asarray(groups[1])[qi]
+        move, ti, qi = move[other], ti[other], qi[other]
     return move, ti - np.searchsorted(tips.move, move), qi
 
 
