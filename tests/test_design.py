@@ -914,11 +914,15 @@ def test_the_compiled_search_gives_the_numpy_pairs_with_exemptions_and_time(name
 
     time, attached_move = np.arange(len(start)) * 0.5, np.where(np.arange(len(start)) % 2 == 1,
                                                                 np.arange(len(start)) - 1, -1)
-    for kwargs in ({"later_only": False}, {"attached": attached_move}, {}):
+    groups = (np.arange(len(start)) // 3, printed.move // 3)  # three moves a group: a move meets no point of its own
+    for kwargs in ({"later_only": False}, {"attached": attached_move}, {}, {"groups": groups}):
         want = move_hits(nozzle, start, end, time, printed, order[1], compiled=False, **kwargs)
         got = move_hits(nozzle, start, end, time, printed, order[1], **kwargs)
         key = [np.sort((m * 10_000 + k) * len(printed.points) + q) for m, k, q in (got, want)]
         assert len(want[0]) > 10_000 and np.array_equal(*key)
+    ungrouped = move_hits(nozzle, start, end, time, printed, order[1], compiled=False)
+    same = groups[0][ungrouped[0]] == groups[1][ungrouped[2]]
+    assert same.sum() > 1000 and len(want[0]) == (~same).sum()  # the last ``want``: grouped
     # The support rule: starts on and off the printed moves, of earlier and later times.
     from arxeld.geometry.nozzle import supported_starts
 
