@@ -21,9 +21,12 @@ from conftest import MESHES
 NEEDLE = load_profile("needle")
 
 
-def decide(pieces: list[tuple[int, list[tuple[float, float, float]]]]) -> list[bool]:
-    """``columns.order``'s columns for pieces given in slab order as (leaf, polyline); each leaf's
-    pieces are counted from its bottom in the order given, all in one floor."""
+def decide(pieces: list[tuple]) -> list[bool]:
+    """``columns.order``'s columns for pieces given in slab order as (leaf, polyline) or
+    (leaf, polyline, floor); each leaf's pieces are counted from its bottom in the order
+    given, in floor 0 unless said."""
+    floor = np.array([p[2] if len(p) > 2 else 0 for p in pieces])
+    pieces = [p[:2] for p in pieces]
     leaf = np.array([lf for lf, _ in pieces])
     local = np.array([int((leaf[:i] == lf).sum()) for i, lf in enumerate(leaf)])
     a = [np.array(p[:-1], float) for _, p in pieces]
@@ -36,7 +39,7 @@ def decide(pieces: list[tuple[int, list[tuple[float, float, float]]]]) -> list[b
         return a[sel], b[sel], owner[sel]
 
     nozzle = Nozzle.from_profile(NEEDLE, margin=PLAN_MARGIN_MM)
-    by, joined = columns.order(leaf, local, np.zeros(len(leaf), int), segments, nozzle)
+    by, joined = columns.order(leaf, local, floor, segments, nozzle)
     return [bool(joined[leaf[by] == lf].any()) for lf in range(int(leaf.max()) + 1)]
 
 
@@ -99,6 +102,16 @@ def test_a_joined_stroke_stays_attached_to_the_stroke_it_leaves():
     audit exempts while the tip is within ρ of the rise's start."""
     x0 = [(1.2, 0.0, 0.0), (1.2, 0.0, 2.6), (0.0, 0.0, 1.4), (0.0, 0.0, 2.0)]
     assert decide([(0, x0), (0, post(0, 2, 4))]) == [True]
+    far = [(0, post(50, 0, 2)), (0, post(50, 2, 4))]  # a column before it, far away
+    assert decide([*far, (1, x0), (1, post(0, 2, 4))]) == [True, True]
+
+
+def test_every_floor_is_checked_past_one_without_pieces_to_join():
+    """Floor 0 holds only leaves of one piece; floor 1 the two posts 1.5 mm apart, of which
+    the first must stay in slab order."""
+    below = [(0, post(0, -2, -1), 0), (1, post(5, -2, -1), 0)]
+    two = [(2, post(0, 0, 2), 1), (3, post(1.5, 0, 2), 1), (2, post(0, 2, 4), 1), (3, post(1.5, 2, 4), 1)]
+    assert decide(below + two) == [False, False, False, True]
 
 
 def test_a_joined_strand_is_checked_against_what_stands_at_its_joint():
