@@ -15,10 +15,11 @@ from arxeld.pipeline import collect_grammars
 from arxeld.pluginmanager import make_plugin_manager
 
 
-def _solved(tmp_path, extents):
-    """A box of ``extents`` mm at R = 8, planned up to the budget (no G-code)."""
+def _solved(tmp_path, extents, job_text="resolution: 8\n"):
+    """A box of ``extents`` mm (at R = 8 unless ``job_text`` says), planned up to the budget
+    (no G-code)."""
     trimesh.creation.box(extents=extents).export(tmp_path / "box.stl")
-    (tmp_path / "job.yaml").write_text("mesh: box.stl\nresolution: 8\n")
+    (tmp_path / "job.yaml").write_text("mesh: box.stl\n" + job_text)
     job = load_job(tmp_path / "job.yaml")
     pm = make_plugin_manager(entry_points=False)
     grammars = collect_grammars(pm, job.profile.nozzle.cone_half_angle_deg)
@@ -37,14 +38,30 @@ def parts(tmp_path_factory):
     return small, large
 
 
-def test_runs_of_moves_are_the_whole_paths_moves_cut(parts):
+@pytest.fixture(scope="module")
+def columns(tmp_path_factory):
+    """A box at R = 4 on the needle profile: its 4 mm arxels print in pieces, most of them as
+    columns (pieces with no travel between)."""
+    return _solved(tmp_path_factory.mktemp("needle"), (24.0, 24.0, 12.0), "resolution: 4\nprofile: needle\n")
+
+
+@pytest.fixture(params=["slab order", "columns"])
+def plan(request, parts, columns):
+    return parts[0] if request.param == "slab order" else columns
+
+
+def test_runs_of_moves_are_the_whole_paths_moves_cut(plan):
     """``Pieces.moves(a, b)`` is the whole path's moves a to b - 1, cut anywhere, even inside a
-    travel or a piece, each starting where the move before it ends."""
-    grid, profile = parts[0]
+    travel or a piece, each starting where the move before it ends; with columns also where
+    a piece goes on from the one before with no travel."""
+    grid, profile = plan
     path = Pieces.of(grid, profile)
     whole = build(grid, profile)
     assert len(whole.points) == len(path) > 1000
-    for a, b in [(0, 1), (0, 7), (1, 2), (5, 777), (777, 778), (len(path) - 3, len(path)), (0, len(path))]:
+    joins = path.out[:-1][path.joined].tolist()
+    assert (len(joins) > 10) == (profile.name == "needle")
+    cuts = [(0, 1), (0, 7), (1, 2), (5, 777), (777, 778), (len(path) - 3, len(path)), (0, len(path))]
+    for a, b in cuts + [(j + d, j + d + 50) for j in joins[:3] for d in (-1, 0, 1)]:
         run = path.moves(a, b)
         for name in ("points", "kind", "flow", "speed", "retract_after", "leaf_at", "piece_at", "retract_before",
                      "prime_after"):
@@ -52,17 +69,19 @@ def test_runs_of_moves_are_the_whole_paths_moves_cut(parts):
         assert np.array_equal(run.start, whole.start if a == 0 else whole.points[a - 1])
 
 
-def test_gcode_does_not_depend_on_the_chunk(parts):
+def test_gcode_does_not_depend_on_the_chunk(plan):
     """Chunks of any size, a multiple of the floors' spacing or not, one move or the whole
-    path, make the same bytes; so does every cut of lowest_after."""
-    grid, profile = parts[0]
+    path, make the same bytes; so does every cut of lowest_after, at a column's joins too."""
+    grid, profile = plan
     path = Pieces.of(grid, profile)
     text = gcode(path, grid, profile)
     assert text.count("; floor ") == -(-len(path) // MOVES_PER_FLOOR) > 1
-    for moves in (1, 333, MOVES_PER_FLOOR, 4 * MOVES_PER_FLOOR + 1, len(path)):
+    joins = path.out[:-1][path.joined].tolist()[:3]
+    for moves in (1, 333, MOVES_PER_FLOOR, 4 * MOVES_PER_FLOOR + 1, len(path), *joins):
         assert "".join(gcode_chunks(path, grid, profile, moves)) == text, moves
     z = build(grid, profile).points[:, 2]
-    for b in (0, 1, 2, 3, 100, MOVES_PER_FLOOR, len(path) // 2, len(path) - 1, len(path)):
+    cuts = (0, 1, 2, 3, 100, MOVES_PER_FLOOR, len(path) // 2, len(path) - 1, len(path))
+    for b in cuts + tuple(j + d for j in joins for d in (-1, 0, 1)):
         assert path.lowest_after(b) == (z[b:].min() if b < len(z) else np.inf), b
 
 
