@@ -169,7 +169,8 @@ def test_columns_cut_the_travel_and_print_clean(metacarpal_needle):
 
     assert per_mm(cols) < 0.8 * per_mm(slab)
     assert abs(cols["path"]["printed_mm"] - slab["path"]["printed_mm"]) < 1e-6 * slab["path"]["printed_mm"]
-    assert cols["audit"] | {"first": []} == {"collisions": 0, "floating": 0, "outside": 0, "below_floor": 0, "first": []}
+    clean = {"collisions": 0, "floating": 0, "outside": 0, "below_floor": 0, "first": []}
+    assert cols["audit"] | {"first": []} == clean
     # The brute-force checker is quadratic: the first floors, columns among them (a prefix of
     # a print is a print).
     head = "\n".join(text.splitlines()[:3000])

@@ -55,9 +55,9 @@ class Pieces:
     piece (up from the last exit, over, straight down onto the entry; the first only over and
     down; none before a piece of a column, ``joined``), then the piece's strokes, read from
     the leaves' placed strokes (``LeafStrokes``, kept on the grid) when a run of moves is
-    asked for (``moves``). So the G-code can be
-    made a run of moves at a time, and the stage holds the pieces, never the whole path's
-    moves (about 60 bytes a piece against 50 a move, some eight moves a piece)."""
+    asked for (``moves``). So the G-code can be made a run of moves at a time, and the stage
+    holds the pieces, never the whole path's moves (about 60 bytes a piece against 50 a
+    move, some eight moves a piece)."""
 
     strokes: LeafStrokes
     offset: np.ndarray  # (3,) grid frame to printer frame

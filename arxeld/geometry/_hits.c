@@ -370,8 +370,9 @@ int64_t arxeld_hit_pairs(const double *model_d, const double *poly, int64_t n_po
  * `step` mm or less, both ends included) and thinned as nozzle._lowest_on_verticals thins
  * them: of a vertical move, only the lowest position within ρ of its start and the lowest
  * beyond. Writes (move, sample, point) triples; `attached` may be NULL, and so may `m_group` and
- * `raw_group` (both or neither): a move never meets a point of its own group. */
-int64_t arxeld_move_hits(const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
+ * `raw_group` (both or neither): a move never meets a point of its own group. Named anew when the
+ * groups came in: a build from before them lacks this name and is refused, not called wrongly. */
+int64_t arxeld_move_hits_grouped(const double *model_d, const double *poly, int64_t n_poly, int64_t later_only,
                          const double *m_start, const double *m_end, const double *m_time, const int64_t *attached,
                          const int64_t *m_group, int64_t n_move, double step,
                          const double *raw, const double *raw_time, const int64_t *raw_move,

@@ -28,8 +28,8 @@ _i64, _ptr = ctypes.c_int64, ctypes.c_void_p
 _lib = load("arxeld.geometry._hits", {
     "arxeld_hit_pairs": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, F64, _ptr, _i64, F64, F64, I64, _i64, I64, I64,
                                 _i64]),
-    "arxeld_move_hits": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, _ptr, _ptr, _i64, ctypes.c_double, F64, F64,
-                                I64, _ptr, _i64, I64, I64, I64, _i64]),
+    "arxeld_move_hits_grouped": (_i64, [F64, F64, _i64, _i64, F64, F64, F64, _ptr, _ptr, _i64, ctypes.c_double,
+                                        F64, F64, I64, _ptr, _i64, I64, I64, I64, _i64]),
     "arxeld_supported": (_i64, [F64, F64, _i64, F64, F64, _i64, ctypes.c_double, U8]),
 }, "collision search")
 
@@ -121,5 +121,5 @@ def move_hits(nozzle, above: float, starts: np.ndarray, ends: np.ndarray, time: 
             att.ctypes.data if att is not None else None, g_move.ctypes.data if g_move is not None else None,
             n, float(step), _f64(points, m, 3), _f64(p_time, m), _i64(p_move, m),
             g_point.ctypes.data if g_point is not None else None, m)
-    mi, ki, qi = _collect(lambda *out: _lib.arxeld_move_hits(*args, *out), 3, max(1024, n))
+    mi, ki, qi = _collect(lambda *out: _lib.arxeld_move_hits_grouped(*args, *out), 3, max(1024, n))
     return mi, ki, qi
