@@ -49,3 +49,34 @@ def test_what_a_later_low_travel_can_strike_is_kept_past_a_chunk_of_high_ones():
     rise, _ = heights([(0.0, 0.0, 10.5), *far, (20.0, 10.0, 12.0), (-20.0, 0.0, 2.0)])
     assert rise[-1] == 100.0
     assert (rise[2:-1] == 12.0 + CLEARANCE).all()  # the travels between the far posts stay low
+
+
+def test_the_tour_is_never_longer_than_rows_and_columns_through_the_true_centres():
+    """``solver.tour_rank`` on random floors of 8 × 8 base cells, some subdivided into eight
+    children: per floor, the closed tour through the leaves' centres in the chosen order is
+    at most that of rows and columns (the first of the orders it weighs). An empty layout
+    ranks nothing; one leaf is first."""
+    from arxeld.design.solver import tour_rank
+
+    assert tour_rank(np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros((0, 3), np.int64)).shape == (0,)
+    assert tour_rank(np.zeros((1, 3), np.int64), np.ones(1, np.int64), np.zeros((1, 3), np.int64)).tolist() == [0]
+    rng = np.random.default_rng(5)
+    children = np.array([(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)])
+    shorter = 0
+    for _ in range(20):
+        cells = np.array([(i, j, 0) for i in range(8) for j in range(8) if rng.random() < 0.8])
+        split = rng.random(len(cells)) < 0.4
+        origin = np.vstack([cells[~split] * 2, (cells[split, None] * 2 + children).reshape(-1, 3)])
+        width = np.concatenate([np.full((~split).sum(), 2), np.ones(8 * split.sum(), np.int64)])
+        rank = tour_rank(origin, width, origin // 2)
+        assert sorted(rank.tolist()) == list(range(len(origin)))
+
+        def tour(by):
+            xy = origin[by, :2] + width[by, None] / 2
+            return float(np.hypot(*(np.roll(xy, -1, axis=0) - xy).T).sum())
+
+        rows = np.lexsort((origin[:, 1], origin[:, 0], origin[:, 2], origin[:, 1] // 2, origin[:, 0] // 2))
+        chosen = tour(np.argsort(rank))
+        assert chosen <= tour(rows) + 1e-9
+        shorter += chosen < tour(rows) - 1e-9
+    assert shorter > 10
