@@ -639,7 +639,7 @@ def solve(layout: Layout, relations: Relations, ranked: list[list[int]], leaf_cl
         stuck += 1
         if cancel is not None and backtracks % 1024 == 0:
             cancel.check()
-        if True:
+        if target < 0 or backtracks > limit:
             raise Unsolvable(*first_failure)
         band = range(min(culprits), k + 1)
         if stuck > stuck_after and not all(safe[by_pos[j]] for j in band):
