@@ -1,5 +1,7 @@
-"""How high each travel goes (``arxeld.design.travel.heights``): clearance off the exit and
-onto the entry where the straight move between clears what is printed, else over everything."""
+"""Travel: how high each travel goes (``arxeld.design.travel.heights``: clearance off the exit
+and onto the entry where the straight move between clears what is printed, else over
+everything), and the tour a floor's slabs follow (``solver.tour_rank``), which decides how
+far each travel goes."""
 
 import numpy as np
 
