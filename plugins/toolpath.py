@@ -58,5 +58,5 @@ def arxel_toolpath(job, grid, out_dir, cancel):
                              "mass_g": round(mass_g(profile, totals.extruded_mm), 3)}
     grid.info["path"] = {"printed_mm": round(totals.printed_mm, 3), "travel_mm": round(totals.travel_mm, 3),
                          "retracts": totals.retracts, "gcode_lines": lines, "columns": path.column_count,
-                         "travels": int(len(path.joined) - path.joined.sum())}
+                         "travels": path.travel_count}
     return grid

@@ -39,13 +39,6 @@ from ..geometry.nozzle import Nozzle, Samples, merge_collinear, move_hits, sampl
 from .travel import Segments
 
 
-def first_pieces(leaf: np.ndarray, leaves: int) -> np.ndarray:
-    """Per leaf, the place of its first piece in slab order (``len(leaf)`` for none)."""
-    first = np.full(leaves, len(leaf), dtype=np.int64)
-    np.minimum.at(first, leaf, np.arange(len(leaf)))
-    return first
-
-
 def order(leaf: np.ndarray, local: np.ndarray, floor: np.ndarray, segments: Segments,
           nozzle: Nozzle) -> tuple[np.ndarray, np.ndarray]:
     """The print order of the pieces with every leaf that may be a column printed as one
@@ -59,18 +52,20 @@ def order(leaf: np.ndarray, local: np.ndarray, floor: np.ndarray, segments: Segm
     where the one before it ends), as the slab cuts make them."""
     k = len(leaf)
     n = int(leaf.max()) + 1 if k else 0
-    first = first_pieces(leaf, n)
-    column = (np.bincount(leaf, minlength=n) > 1) & ~_struck(leaf, local, floor, segments, nozzle, first)
+    first = np.full(n, k, dtype=np.int64)  # each leaf's first piece in slab order
+    np.minimum.at(first, leaf, np.arange(k))
+    multi = np.bincount(leaf, minlength=n) > 1
+    column = multi & ~_struck(leaf, local, floor, segments, nozzle, first, multi)
     by = np.lexsort((local, np.where(column[leaf], first[leaf], np.arange(k))))
     joined = np.zeros(k, bool)
     joined[1:] = (leaf[by][1:] == leaf[by][:-1]) & column[leaf[by][1:]]
     return by, joined
 
 
-def _struck(leaf, local, floor, segments, nozzle, first) -> np.ndarray:
-    """Per leaf, whether something rules out its column (``order``'s two checks)."""
+def _struck(leaf, local, floor, segments, nozzle, first, multi) -> np.ndarray:
+    """Per leaf, whether something rules out its column (``order``'s two checks); ``multi``:
+    the leaves of more than one piece."""
     struck = np.zeros(len(first), bool)
-    multi = np.bincount(leaf, minlength=len(first)) > 1
     bounds = np.flatnonzero(np.concatenate([[True], floor[1:] != floor[:-1], [True]]))
     for f0, f1 in zip(bounds[:-1], bounds[1:]):
         if not (local[f0:f1] > 0).any():

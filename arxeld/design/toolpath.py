@@ -156,6 +156,11 @@ class Pieces:
         """Leaves printed as columns (their pieces one strand, ``columns``)."""
         return len(np.unique(self.pos[self.joined]))
 
+    @property
+    def travel_count(self) -> int:
+        """Travels in the path: one before every piece that does not go on from the one before."""
+        return int(len(self.joined) - self.joined.sum())
+
     def hops(self, p0: int, p1: int) -> np.ndarray:
         """Travel moves before each of pieces p0 .. p1 - 1: three, two before the first (it
         starts above the first entry), none before a piece that goes on from the one before."""

@@ -9,9 +9,9 @@
  * Both produce exactly what their numpy twins produce (tests/test_gcode_text.py holds
  * them to it, byte for byte): words follow the regular expression of replay._TOKEN,
  * numbers are read correctly rounded as Python's float() reads them, and written
- * correctly rounded as Python's "%.3f" writes them, with a point whatever the locale. Loaded with ctypes; the module init
- * below only makes the file an importable extension, so that setuptools builds it and
- * importlib finds its path.
+ * correctly rounded as Python's "%.3f" writes them, with a point whatever the locale.
+ * Loaded with ctypes; the module init below only makes the file an importable extension,
+ * so that setuptools builds it and importlib finds its path.
  */
 #define _GNU_SOURCE /* strtod_l, newlocale, uselocale */
 #include <Python.h>
