@@ -21,6 +21,11 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+# No part of a hot end, nor a strand's motion, is a metre long: sizes past this are refused
+# where they are read (numbers near the top of the double range overflow the planner's
+# geometry into a traceback otherwise).
+HOT_END_MM = 1000.0
+
 # Cura's fdmprinter default for machine_head_with_fans_polygon, which its Anycubic Kossel
 # definition inherits: 20 mm to one side, 10 mm to the other three, around the nozzle.
 CURA_HEAD_POLYGON = ((-20.0, 10.0), (10.0, 10.0), (10.0, -10.0), (-20.0, -10.0))
@@ -30,15 +35,16 @@ class Nozzle(_Strict):
     """The hot end of DESIGN.md: a tip of radius r, a cone of half-angle θ up to the nozzle
     length L (tip to the lowest part of the print head), and the head's footprint above it."""
 
-    diameter_mm: float = Field(0.4, gt=0)
-    tip_outer_diameter_mm: float = Field(1.0, gt=0)
+    diameter_mm: float = Field(0.4, gt=0, le=HOT_END_MM)
+    tip_outer_diameter_mm: float = Field(1.0, gt=0, le=HOT_END_MM)
     cone_half_angle_deg: float = Field(45.0, gt=0, lt=90)
-    cone_length_mm: float = Field(3.0, gt=0, description="nozzle length: tip to the lowest part of the print head")
+    cone_length_mm: float = Field(3.0, gt=0, le=HOT_END_MM,
+                                  description="nozzle length: tip to the lowest part of the print head")
     head_polygon_mm: tuple[tuple[float, float], ...] = Field(
         CURA_HEAD_POLYGON, description="the print head's footprint around the nozzle: 3 to 64 (x, y) corners, mm, "
                                        "in the printer's frame")
-    joint_radius_mm: float = Field(0.5, ge=0)
-    clearance_mm: float = Field(1.0, ge=0)
+    joint_radius_mm: float = Field(0.5, ge=0, le=HOT_END_MM)
+    clearance_mm: float = Field(1.0, ge=0, le=HOT_END_MM)
 
     @field_validator("head_polygon_mm")
     @classmethod
@@ -46,8 +52,8 @@ class Nozzle(_Strict):
         # Counted here, after the corners validated: a bad corner is one error, not two.
         if not 3 <= len(v) <= 64:
             raise ValueError(f"the head polygon has {len(v)} corners; give 3 to 64")
-        if any(abs(c) > 1000 for pt in v for c in pt):
-            raise ValueError("head polygon coordinates must be within 1000 mm of the nozzle")
+        if any(abs(c) > HOT_END_MM for pt in v for c in pt):
+            raise ValueError(f"head polygon coordinates must be within {HOT_END_MM:g} mm of the nozzle")
         return v
 
 
@@ -82,18 +88,19 @@ class Wire(_Strict):
     """Spatial-printing motion primitives; defaults are Cura Wire Printing's."""
 
     strategy: Literal["compensate", "knot", "retract"] = "compensate"
-    line_width_mm: float = Field(0.4, gt=0)
+    line_width_mm: float = Field(0.4, gt=0, le=HOT_END_MM)
     dwell_up_s: float = Field(0.0, ge=0)
     dwell_down_s: float = Field(0.0, ge=0)
     dwell_flat_s: float = Field(0.1, ge=0)
-    ease_up_mm: float = Field(0.3, ge=0)
-    knot_mm: float = Field(0.6, ge=0)
-    fall_down_mm: float = Field(0.5, ge=0)
-    drag_along_mm: float = Field(0.6, ge=0)
+    ease_up_mm: float = Field(0.3, ge=0, le=HOT_END_MM)
+    knot_mm: float = Field(0.6, ge=0, le=HOT_END_MM)
+    fall_down_mm: float = Field(0.5, ge=0, le=HOT_END_MM)
+    drag_along_mm: float = Field(0.6, ge=0, le=HOT_END_MM)
     straight_before_down_pct: float = Field(20.0, ge=0, le=100)
-    retract_mm: float = Field(1.0, ge=0)
-    retract_min_travel_mm: float = Field(1.5, ge=0)
-    min_slab_mm: float = Field(1.0, gt=0, description="shortest slab a floor is printed in; sets the smallest arxel")
+    retract_mm: float = Field(1.0, ge=0, le=HOT_END_MM)
+    retract_min_travel_mm: float = Field(1.5, ge=0, le=HOT_END_MM)
+    min_slab_mm: float = Field(1.0, gt=0, le=HOT_END_MM,
+                               description="shortest slab a floor is printed in; sets the smallest arxel")
 
 
 class Motion(_Strict):

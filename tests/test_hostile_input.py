@@ -81,6 +81,20 @@ def test_non_finite_profile_value_is_refused(tmp_path):
     assert result.returncode == 2 and "resolution_mm: " in result.stderr and "finite" in result.stderr
 
 
+@pytest.mark.parametrize("section, key", [("nozzle", "joint_radius_mm"), ("nozzle", "cone_length_mm"),
+                                          ("wire", "knot_mm"), ("wire", "line_width_mm")])
+def test_a_hot_end_size_past_a_metre_is_one_line_exit_2(write_job, tmp_path, section, key):
+    """1e308 is finite, but the planner's geometry overflows on it (a traceback before this
+    bound): every size of the hot end and the strand's motion is held within 1000 mm."""
+    profile = tmp_path / "huge.yaml"
+    profile.write_text(f"name: huge\nresolution_mm: 8\nmachine: {{build_radius_mm: 90, build_height_mm: 300}}\n"
+                       f"temperatures: {{hotend_c: 200}}\n{section}: {{{key}: 1e308}}\n")
+    result = run_cli("plan", write_job(f"mesh: ulna.stl\nunits: m\nscale: 0.6667\nprofile: {profile}\n"))
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert f"{section}.{key}: " in result.stderr and "at most 1000" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
 def test_mesh_without_volume_is_refused(tmp_path):
     trimesh.Trimesh(vertices=[[0, 0, 0], [10, 0, 0], [0, 10, 0], [10, 10, 0]], faces=[[0, 1, 2], [1, 3, 2]]) \
         .export(tmp_path / "flat.stl")
