@@ -1001,3 +1001,24 @@ def test_a_plan_past_the_daemons_memory_cap_fails_alone_and_the_printer_still_pr
     result = run_cli("submit", EXAMPLES / "gcode" / "bringup.gcode", "--wait", "--socket", d.sock)
     assert result.returncode == 0, result.stderr
     assert "G28" in log.read_text()
+
+
+def test_a_planner_that_crashes_leaves_its_reason_and_its_output_in_the_jobs_log(daemon, tmp_path):
+    """A planner that dies without its own one-line error (a crash in C, the OOM killer, a
+    library that exits) fails its job with how it stopped and its last words, and all it
+    printed goes into the job's log; the daemon plans the next job."""
+    d = daemon()
+    job = d.submit(quick_job(tmp_path), print_it=False)
+    d.wait(job["id"], states=("planning",))
+    poll(lambda: any((d.state / "jobs" / str(job["id"])).glob("plan-*/.stderr.txt")), "the planner kept its stderr")
+    planner = _planner_of(d.proc.pid)
+    os.kill(planner, signal.SIGSEGV)
+    failed = d.wait(job["id"])
+    assert failed["state"] == "failed", failed
+    assert failed["reason"].startswith("the planner was killed by SIGSEGV: Fatal Python error: Segmentation fault")
+    assert "\n" not in failed["reason"] and "job's log" in failed["reason"]
+    log = d.api("GET", f"/jobs/{job['id']}/log")["log"]
+    assert "planner: Fatal Python error: Segmentation fault" in log and "planner:   File " in log, log
+    assert not list((d.state / "jobs" / str(job["id"])).glob("plan-*")), "the attempt folder is removed"
+    again = d.submit(quick_job(tmp_path), print_it=False)
+    assert d.wait(again["id"], states=SETTLED)["state"] == "ready"

@@ -8,7 +8,9 @@ it is complete, so a cut-short plan leaves nothing half-written.
 
 from __future__ import annotations
 
+import collections
 import ctypes
+import faulthandler
 import json
 import multiprocessing
 import os
@@ -28,6 +30,8 @@ from .intake import JOB_YAML, public
 from .jobs import Jobs
 
 PLAN_PROGRESS = ".progress.json"  # the planner's stage, in its attempt folder while it runs
+PLANNER_OUTPUT = ".stderr.txt"  # the planner's standard error (its fd 2), in its attempt folder
+OUTPUT_LINES = 200  # of the planner's standard error, at most, copied into the job's log
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -62,6 +66,7 @@ def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, m
     """
     _die_with_parent(parent_pid)
     os.nice(10)
+    _keep_stderr(Path(out_dir) / PLANNER_OUTPUT)
     from ..memory import capped
     from ..pipeline import run
     from ..pluginmanager import make_plugin_manager
@@ -87,6 +92,35 @@ def _plan_worker(job_file: str, out_dir: str, parent_pid: int, max_cells: int, m
     except ArxelError as exc:
         (out / ERROR_TXT).write_text(public(str(exc), upload, out) + "\n")
         raise SystemExit(2) from None
+
+
+def _keep_stderr(path: Path) -> None:
+    """Send the process's fd 2 to ``path``, so that what a crash prints is kept for the job's log.
+
+    fd 2 rather than ``sys.stderr``: a traceback, and also what a C library prints before it
+    exits (a BLAS that cannot get its buffers) or a fatal signal's faulthandler dump.
+    """
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    os.dup2(fd, 2)
+    os.close(fd)
+    faulthandler.enable()
+
+
+def _exit_reason(exitcode: int, output: list[str], max_memory_mb: int) -> str:
+    """One line for a planner that stopped without its own (error.txt): how, and its last words.
+
+    The last words are a traceback's last line (the exception), faulthandler's "Fatal
+    Python error" on a fatal signal, or whatever a library printed last before it exited.
+    Such a stop is often the memory cap biting where no MemoryError can be raised (in a C
+    library, or in numpy without the GIL), so the line names the cap as well.
+    """
+    how = (f"was killed by {signal.Signals(-exitcode).name}" if exitcode < 0 and -exitcode in signal.valid_signals()
+           else f"exited with code {exitcode}")
+    said = [line.strip() for line in output if line.strip() and not line[:1].isspace()]
+    fatal = [line for line in said if line.startswith("Fatal Python error")]  # faulthandler's first line
+    last = (fatal or said or [None])[-1]
+    return (f"the planner {how}" + (f": {last[:300]}" if last else "") + " (its output is in the job's log; "
+            f"if the plan ran out of its {max_memory_mb} MB, raise max_memory_mb (arxeld --max-memory))")
 
 
 class Planner:
@@ -139,9 +173,10 @@ class Planner:
     def _planned(self, job_id: int, exitcode: int, attempt: Path) -> None:
         d = self.jobs.job_dir(job_id)
         try:
+            output = self._log_output(job_id, attempt)
             if exitcode != 0:
                 err = attempt / ERROR_TXT
-                reason = err.read_text().strip() if err.is_file() else f"the planner exited with code {exitcode}"
+                reason = err.read_text().strip() if err.is_file() else _exit_reason(exitcode, output, self.max_memory_mb)
                 self.jobs.set(job_id, "failed", reason, only_from=("planning",))
                 return
             out, old = d / "out", d / "out.old"
@@ -159,6 +194,20 @@ class Planner:
             self.jobs.set(job_id, "failed", f"could not keep the plan: {exc.strerror}", only_from=("planning",))
         finally:
             shutil.rmtree(attempt, ignore_errors=True)
+
+    def _log_output(self, job_id: int, attempt: Path) -> list[str]:
+        """Move the planner's standard error into the job's log (its last OUTPUT_LINES lines) and return them."""
+        path = attempt / PLANNER_OUTPUT
+        try:
+            with path.open(encoding="utf-8", errors="replace") as f:
+                lines = [public(line.rstrip("\n"), attempt, self.jobs.job_dir(job_id))
+                         for line in collections.deque(f, maxlen=OUTPUT_LINES)]
+            path.unlink()
+        except OSError:
+            return []
+        for line in lines:
+            self.jobs.log_line(job_id, "planner: " + line)
+        return lines
 
     def cancel(self, job_id: int) -> None:
         """Stop planning ``job_id`` (its state is the caller's)."""
