@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 import yaml
+from scipy.spatial import cKDTree
 
 from arxeld import facts
 from arxeld.errors import ArxelError, CancelToken
@@ -133,12 +134,16 @@ def plan(job_file: Path, out: Path, timeout: float) -> dict:
     finally:
         timer.cancel()
     gcode = out / facts.PRINT_GCODE
-    figures = travel_per_printed_mm(gcode, job.profile) if gcode.exists() else {}
+    pitch = min((report.get("slabs") or {}).get("pitch_mm", {}).values(), default=None)
+    unjoined = not (report.get("path") or {}).get("columns")
+    figures = travel_per_printed_mm(gcode, job.profile, pitch if unjoined else None) if gcode.exists() else {}
     return {"status": "planned", "report": report, "seconds": time.perf_counter() - t0, "travel": figures}
 
 
-def travel_per_printed_mm(gcode: Path, profile) -> dict:
-    """Travel per printed mm over the whole file and over the print (first to last printed move)."""
+def travel_per_printed_mm(gcode: Path, profile, pitch_mm: float | None = None) -> dict:
+    """Travel per printed mm over the whole file and over the print (first to last printed
+    move), and, given the slab pitch, ``bound``: the least travel per printed mm over the
+    print of any order that prints the same pieces slab by slab (see ``slab_bound``)."""
     rp = Parser.for_profile(profile).parse(gcode.read_bytes())
     length = np.linalg.norm(np.diff(rp.points, axis=0), axis=1)
     ext = rp.extruding
@@ -147,8 +152,43 @@ def travel_per_printed_mm(gcode: Path, profile) -> dict:
         return {}
     on = np.flatnonzero(ext)
     span = slice(on[0], on[-1] + 1)
-    return {"whole": round(float(length[~ext].sum()) / printed, 3),
-            "print": round(float(length[span][~ext[span]].sum()) / printed, 3)}
+    figures = {"whole": round(float(length[~ext].sum()) / printed, 3),
+               "print": round(float(length[span][~ext[span]].sum()) / printed, 3)}
+    if pitch_mm:
+        figures["bound"] = round(slab_bound(rp, pitch_mm, profile.nozzle.clearance_mm) / printed, 3)
+    return figures
+
+
+def slab_bound(rp, pitch_mm: float, clearance_mm: float) -> float:
+    """The least travel (mm) between the pieces of a replayed print that any order printing
+    them slab by slab needs, each travel lifting ``clearance_mm`` off its exit and coming down
+    that much onto its entry.
+
+    A piece is a run of printing moves; its slab is the one that holds its top (pieces never
+    cross a slab boundary). Slab by slab, every piece of a slab but one is entered from the
+    exit of another piece of the same slab, at least as far as the nearest such exit; the
+    one left out is the slab's farthest, and each travel also climbs and descends the
+    clearance. A lower bound for every such order (the order the solver's relation tables
+    take, and the turned slabs of ``arxeld.design.turns``), not for one that prints a leaf's
+    pieces as one strand: the needle profile's columns are not slab by slab, so the bound is
+    given only where no piece went on from the one before."""
+    ext = rp.extruding.astype(np.int8)
+    starts = np.flatnonzero(np.diff(np.concatenate([[0], ext])) == 1)
+    ends = np.flatnonzero(np.diff(np.concatenate([ext, [0]])) == -1)
+    if len(starts) < 2:
+        return 0.0
+    entry, exit_ = rp.points[starts], rp.points[ends + 1]
+    top = np.maximum.reduceat(np.where(rp.extruding, rp.points[1:, 2], -np.inf), starts)  # each piece's highest
+    slab = np.ceil(top / pitch_mm - 1e-3).astype(np.int64) - 1
+    total = clearance_mm * 2 * (len(starts) - 1)
+    for s in np.unique(slab):
+        mine = np.flatnonzero(slab == s)
+        if len(mine) < 2:
+            continue
+        d, j = cKDTree(exit_[mine]).query(entry[mine], k=2)
+        nearest = np.where(j[:, 0] == np.arange(len(mine)), d[:, 1], d[:, 0])  # another piece's exit
+        total += float(nearest.sum() - nearest.max())
+    return total
 
 
 def row(mesh: Mesh, resolution: float, level: int, profile: str, result: dict) -> dict:
@@ -171,6 +211,7 @@ def row(mesh: Mesh, resolution: float, level: int, profile: str, result: dict) -
         "print_s": est.get("print_s"),
         "travel_per_printed_mm": round(travel / printed, 3) if printed else None,
         "print_travel_per_printed_mm": (result.get("travel") or {}).get("print"),
+        "print_travel_bound": (result.get("travel") or {}).get("bound"),
         "plan_s": round(result["seconds"], 2),
         "warnings": len(r.get("warnings") or []),
     }
@@ -188,7 +229,7 @@ def _cell(v, digits: int = 3) -> str:
 
 def markdown(rows: list[dict], notes: list[str]) -> str:
     head = ["mesh", "R", "lvl", "profile", "result", "fidelity", "dens. err", "opac. err", "configs", "parts/mesh",
-            "audit", "print min", "travel/mm", "in print", "plan s"]
+            "audit", "print min", "travel/mm", "in print", "bound", "plan s"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for x in rows:
         if x["status"] == "planned":
@@ -203,7 +244,7 @@ def markdown(rows: list[dict], notes: list[str]) -> str:
                                       _cell(x["fidelity"]), _cell(x["density_error"]), _cell(x["opacity_error"]),
                                       _cell(x["configurations_used"]), parts, _cell(x["audit_findings"]),
                                       _cell(minutes), _cell(x["travel_per_printed_mm"]),
-                                      _cell(x["print_travel_per_printed_mm"]),
+                                      _cell(x["print_travel_per_printed_mm"]), _cell(x["print_travel_bound"]),
                                       _cell(x["plan_s"])]) + " |")
     return "\n".join(out + [""] + [f"- {n}" for n in notes]) + "\n"
 

@@ -23,6 +23,7 @@ def arxel_toolpath(job, grid, out_dir, cancel):
         return grid
     profile = job.profile
     path = Pieces.of(grid, profile)  # the path a row per piece: its moves are filled a chunk at a time
+    grid.leaves.fields["order"][:] = path.print_order()  # as printed: turned slabs changed it
     # The build volume was checked by the discretise stage, before the solve; the audit below
     # still replays every position against it. The text is written and audited chunk by
     # chunk, in print order; a plan that fails leaves no G-code behind (``replacing``).
@@ -58,5 +59,5 @@ def arxel_toolpath(job, grid, out_dir, cancel):
                              "mass_g": round(mass_g(profile, totals.extruded_mm), 3)}
     grid.info["path"] = {"printed_mm": round(totals.printed_mm, 3), "travel_mm": round(totals.travel_mm, 3),
                          "retracts": totals.retracts, "gcode_lines": lines, "columns": path.column_count,
-                         "travels": path.travel_count}
+                         "travels": path.travel_count, "turned_slabs": path.turned}
     return grid

@@ -385,7 +385,8 @@ def assert_solved_fields(p: Planned):
     assert sorted(a["order"] for a in arxels) == list(range(len(arxels)))
     # The G-code visits the arxels in that order, each marked by its comment.
     # The G-code prints every arxel in pieces, one per slab it spans, slab by slab: its first
-    # pieces come in the solved order, and each arxel has the pieces its size is cut into.
+    # pieces come in grid.json's order (the solver's, as turned slabs print it), and each
+    # arxel has the pieces its size is cut into.
     marks = re.findall(r"^; arxel (\d+) level (\d+) piece (\d+)$", p.gcode, flags=re.M)
     by_order = sorted(arxels, key=lambda a: a["order"])
     firsts = [(int(i), int(lv)) for i, lv, k in marks if k == "0"]

@@ -243,7 +243,7 @@ def test_every_travel_lifts_the_clearance_off_the_exit_and_onto_the_entry(tmp_pa
             assert np.hypot(*rise[:2]) < 1e-6 and rise[2] >= clearance - 1e-3, (i, rise)
             assert np.hypot(*drop[:2]) < 1e-6 and drop[2] >= clearance - 1e-3, (j, drop)
             checked += np.hypot(*path[:2]) > 1e-6
-    assert checked > 50
+    assert checked > 40  # (a turned slab starts at the exit the slab below ended at: straight up and down)
 
 
 def test_travel_per_printed_mm_stays_low_on_a_ring(tmp_path):

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry.nozzle import Nozzle, Samples, merge_collinear, move_hits, sample_moves
+from ..geometry.nozzle import Nozzle, Samples, move_hits, sample_moves, strand_strokes
 from .travel import Segments
 
 
@@ -106,20 +106,9 @@ def _joins(a, b, piece, leaf, local, first, nozzle, multi, struck) -> None:
     seg = cand[np.argsort(leaf[piece[cand]], kind="stable")]  # each leaf's segments, its pieces in order
     sa, sb, sp = a[seg], b[seg], piece[seg]
     sl = leaf[sp]
-    # The leaves' strands as one polyline, with a travel from each to the next (never one
-    # stroke with a printed move), cut into strokes as the audit cuts them.
-    opens = np.concatenate([[True], sl[1:] != sl[:-1]])  # the segment that starts a leaf's strand
-    at_b = np.arange(len(seg)) + np.cumsum(opens)  # where each segment's end goes in the polyline
-    pts = np.empty((len(seg) + int(opens.sum()), 3))
-    pts[at_b], pts[at_b[opens] - 1] = sb, sa[opens]
-    prints = np.ones(len(pts) - 1, bool)
-    prints[at_b[opens][1:] - 2] = False  # the travels between leaves
-    cut = merge_collinear(pts, prints)
-    cut = cut[:-1][prints[cut[:-1]]], cut[1:][prints[cut[:-1]]]  # each printed stroke's first and last point
-    seg_at = np.zeros(len(pts), np.int64)
-    seg_at[at_b] = np.arange(len(seg))
-    lo, hi = seg_at[cut[0] + 1], seg_at[cut[1]]  # its first and last segment
-    s_a, s_b, s_leaf = pts[cut[0]], pts[cut[1]], sl[lo]
+    # Each leaf's pieces as one strand, cut into strokes as the audit cuts them.
+    lo, hi = strand_strokes(sa, sb, sl)  # each stroke's first and last segment
+    s_a, s_b, s_leaf = sa[lo], sb[hi], sl[lo]
     joins = np.flatnonzero(sp[lo] != sp[hi])  # strokes that run across a slab boundary
     if len(joins) == 0:
         return

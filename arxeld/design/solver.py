@@ -89,16 +89,16 @@ class Layout:
         return cls(grid.resolution_mm / units, origin, width, base, order, by_position, slab, height,
                    first_slab, in_slab)
 
-    def pieces(self) -> tuple[np.ndarray, np.ndarray]:
-        """The print order of pieces: (leaf, piece index from the leaf's bottom) each, by the
-        slab that holds the piece's top, then by the leaves' order within a slab (the
-        relation tables assume this)."""
+    def pieces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The print order of pieces: (leaf, piece index from the leaf's bottom, the slab that
+        holds the piece's top) each, by that slab, then by the leaves' order within a slab
+        (the relation tables assume this)."""
         count = self.width // self.height
         leaf = np.repeat(np.arange(len(self.width)), count)
         local = np.arange(len(leaf)) - np.repeat(np.cumsum(count) - count, count)
         slab = (self.origin[leaf, 2] + self.height[leaf] * (local + 1) - 1) // self.slab
         srt = np.lexsort((self.in_slab[leaf], slab))
-        return leaf[srt], local[srt]
+        return leaf[srt], local[srt], slab[srt]
 
 
 def _hilbert(x: np.ndarray, y: np.ndarray, bits: int) -> np.ndarray:
@@ -132,22 +132,10 @@ def _moore(x: np.ndarray, y: np.ndarray, bits: int) -> np.ndarray:
     return quadrant * m * m + _hilbert(lx, ly, bits - 1)
 
 
-def tour_rank(origin: np.ndarray, width: np.ndarray, base: np.ndarray) -> np.ndarray:
-    """Each leaf's rank in the order that every slab prints its pieces in.
-
-    The relation tables take one order of two leaves for every slab they share, so a floor's
-    slabs all follow one order, and the head goes back from the last leaf of a slab to the
-    first of the next: a closed tour travels least. Rows and columns (the paper's order)
-    travel back along every row; a serpentine over the base cells (by rows, or by columns)
-    does not on a plain floor; the Moore curve through the leaves' centres is closed, steps
-    between neighbours, goes round rings and keeps a subdivided arxel's children together.
-    Per floor (floors share no slab) the order whose closed tour through the leaves'
-    centres is shortest is taken, the rows on a tie. Vectorised: a few sorts per order, no
-    loop over leaves.
-    """
+def tour_ranks(origin: np.ndarray, width: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each leaf's rank in each of the tours (m, n), floor by floor, and each tour's closed
+    length through the leaves' centres on each floor (m, floors): see ``tour_rank``."""
     n = len(width)
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
     o, b, floor = origin, base, base[:, 2]
     centre = o[:, :2] * 2 + width[:, None]  # doubled, so that every centre is a whole cell
     bits = max(1, int(centre.max()).bit_length())
@@ -165,7 +153,28 @@ def tour_rank(origin: np.ndarray, width: np.ndarray, base: np.ndarray) -> np.nda
         nxt = np.arange(1, n + 1)
         nxt[np.concatenate([first[1:], [n]]) - 1] = first  # each floor's last leaf returns to its first
         np.add.at(cost[i], f, np.hypot(*(p[nxt] - p).T))
-    chosen = np.argmin(cost, axis=0)[floor]  # the first of equals: the rows
+    return rank, cost
+
+
+def tour_rank(origin: np.ndarray, width: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Each leaf's rank in the order that every slab prints its pieces in.
+
+    The relation tables take one order of two leaves for every slab they share, so a floor's
+    slabs all follow one order, and the head goes back from the last leaf of a slab to the
+    first of the next: a closed tour travels least. Rows and columns (the paper's order)
+    travel back along every row; a serpentine over the base cells (by rows, or by columns)
+    does not on a plain floor; the Moore curve through the leaves' centres is closed, steps
+    between neighbours, goes round rings and keeps a subdivided arxel's children together.
+    Per floor (floors share no slab) the order whose closed tour through the leaves'
+    centres is shortest is taken, the rows on a tie. Vectorised: a few sorts per order, no
+    loop over leaves. (Where the tour is not closed, ``turns`` may print a slab in another
+    of these tours, or backwards, once the solver has chosen the shapes.)
+    """
+    n = len(width)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    rank, cost = tour_ranks(origin, width, base)
+    chosen = np.argmin(cost, axis=0)[base[:, 2]]  # the first of equals: the rows
     # Each order's ranks run floor by floor over the same positions, so taking every floor's
     # ranks from its chosen order is again a permutation.
     return rank[chosen, np.arange(n)]

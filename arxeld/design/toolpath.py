@@ -23,9 +23,9 @@ import numpy as np
 from ..gcode import text
 from ..gcode.replay import replay
 from ..geometry.nozzle import PLAN_MARGIN_MM, Nozzle
-from . import columns, travel
+from . import columns, travel, turns
 from .grammar import KINDS
-from .solver import Layout
+from .solver import Layout, tour_ranks
 from .wire import BOTTOM, FLAT, LeafStrokes, Templates
 
 TRAVEL = -1
@@ -71,6 +71,7 @@ class Pieces:
     out: np.ndarray  # (k + 1,) index of each piece's first move; out[-1] moves in all
     lowest: np.ndarray  # (k + 1,) the lowest position of the moves from piece p on (inf after the last)
     joined: np.ndarray  # (k,) bool: the piece goes on from the one before, its column's, with no travel
+    turned: int = 0  # slabs printed backwards (``turns``)
 
     @classmethod
     def of(cls, grid, profile) -> "Pieces":
@@ -95,7 +96,7 @@ class Pieces:
         layout = Layout.of(grid, templates.pitches)
         position = np.empty(n, dtype=np.int64)
         position[st.rows] = np.arange(n)
-        leaf_p, local_p = layout.pieces()
+        leaf_p, local_p, slab_p = layout.pieces()
         pos_p = position[leaf_p]
         run_lo, run_leaf, run_piece = st.runs()
         span = int(local_p.max()) + 2 if len(local_p) else 1
@@ -103,7 +104,7 @@ class Pieces:
         at = np.searchsorted(run_key, pos_p * span + local_p)
         keep = at < len(run_key)
         keep[keep] = run_key[at[keep]] == (pos_p * span + local_p)[keep]
-        pos_p, local_p, at = pos_p[keep], local_p[keep].astype(np.int32), at[keep]
+        pos_p, local_p, slab_p, at = pos_p[keep], local_p[keep].astype(np.int32), slab_p[keep], at[keep]
         floor_p = layout.base_ijk[leaf_p[keep], 2]
         s_lo = run_lo[at]
         seg_n = np.append(run_lo, len(st.kind))[at + 1] - s_lo
@@ -114,12 +115,18 @@ class Pieces:
                    np.zeros(k + 1, np.int64), np.full(k + 1, np.inf), np.zeros(k, bool))
         nozzle = Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM)
         # Under a head lower than the floor, any later neighbour strikes a column: not tried.
+        # Elsewhere a slab may run its tour backwards (``turns``).
         if grid.resolution_mm <= profile.tallest_beside_tip_mm and (local_p > 0).any():
             by, path.joined = columns.order(pos_p, local_p, floor_p, path.segments, nozzle)
-            for name in ("first_pt", "seg_n", "pos", "local"):
-                setattr(path, name, getattr(path, name)[by])
+        else:
+            ranks = tour_ranks(layout.origin, layout.width, layout.base_ijk)[0][:, st.rows]  # by print position
+            by, path.turned = turns.order(slab_p, local_p, lambda t: ranks[t][pos_p], len(ranks), path.segments,
+                                          nozzle, layout.slab * layout.unit_mm)
+            del ranks
+        for name in ("first_pt", "seg_n", "pos", "local"):
+            setattr(path, name, getattr(path, name)[by])
         first_pt, seg_n = path.first_pt, path.seg_n
-        del floor_p
+        del floor_p, slab_p
         entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
         # The highest and lowest stroke end of each piece, a batch of pieces at a time.
         top, low = np.empty(k), np.empty(k)
@@ -150,6 +157,14 @@ class Pieces:
     def __len__(self) -> int:
         """Moves in the whole path."""
         return int(self.out[-1])
+
+    def print_order(self) -> np.ndarray:
+        """Each leaf's place in print order, by its first piece printed (grid leaf order): the
+        solver's order, but for the slabs that ``turns`` printed in another."""
+        positions, first = np.unique(self.pos, return_index=True)
+        order = np.empty(len(self.strokes.rows), np.int64)
+        order[self.strokes.rows[positions]] = np.argsort(np.argsort(first))
+        return order
 
     @property
     def column_count(self) -> int:

@@ -153,6 +153,30 @@ def merge_collinear(points: np.ndarray, extruding: np.ndarray | None = None) -> 
     return np.concatenate([[0], np.flatnonzero(~same) + 1, [len(points) - 1]])
 
 
+def strand_strokes(starts: np.ndarray, ends: np.ndarray, strand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The strokes the audit reads from printed segments: (first, last) segment of each.
+
+    The segments are in print order and each ``strand`` (a run of one id) is one polyline,
+    every segment starting where the one before it ended; between strands the G-code
+    travels, so no stroke runs from one into the next. Within a strand the moves are cut
+    as ``merge_collinear`` cuts them, so a check of these strokes has the audit's
+    exemptions (a stroke's ends), not the segments' finer ones.
+    """
+    if len(starts) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    opens = np.concatenate([[True], strand[1:] != strand[:-1]])  # the segment that starts a strand
+    at_b = np.arange(len(starts)) + np.cumsum(opens)  # where each segment's end goes in the polyline
+    pts = np.empty((len(starts) + int(opens.sum()), 3))
+    pts[at_b], pts[at_b[opens] - 1] = ends, starts[opens]
+    prints = np.ones(len(pts) - 1, bool)
+    prints[at_b[opens][1:] - 2] = False  # the travels between strands
+    cut = merge_collinear(pts, prints)
+    first, last = cut[:-1][prints[cut[:-1]]], cut[1:][prints[cut[:-1]]]  # each stroke's first and last point
+    seg_at = np.zeros(len(pts), np.int64)
+    seg_at[at_b] = np.arange(len(starts))
+    return seg_at[first + 1], seg_at[last]
+
+
 def _lowest_on_verticals(tips: Samples, nozzle: Nozzle) -> np.ndarray:
     """The tips worth searching: all but those of vertical moves that cannot hit anything a
     lower tip of the move misses.

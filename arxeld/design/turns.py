@@ -1,0 +1,177 @@
+"""Turns: each slab may print its pieces in another tour, or backwards, to travel less.
+
+Every slab of a floor prints its pieces in one tour (``solver.tour_rank``), because the
+relation tables take one order of two leaves for all the slabs they share; the solver picks
+the tour whose closed length is shortest. On a floor where no tour is closed (a strip, a
+floor of a few rows, parts with gaps) the head then goes back from the end of every slab to
+the tour's start, and a tour that steps well through one part of the floor may jump across
+another: on the ulna at R = 8 under the stock head, returns of 33 mm per slab and a 64 mm
+jump inside each, half of the print's travel. Once the shapes are chosen, a slab may print
+its pieces in any of the tours ``solver.tour_ranks`` makes, forwards or backwards.
+
+Only the order of pieces within one slab changes: all of the slabs below still print before
+it and all above after it, so a piece meets exactly what it met before from other slabs. A
+slab takes another order only where, in that order, under the nozzle model with the
+planner's margin and the strand (as the solver checks strokes):
+
+* no nozzle position of a piece meets a piece of the slab printed before it: neither along
+  its strokes, cut as the audit cuts them, nor on the descent onto its entry (a descent
+  meets nothing its lowest position, the entry, does not, and exempts only the ball of ρ
+  round it, as ``columns`` checks it); and
+* every piece's entry that is not on the bed lies within ρ of material printed before it
+  (below, or earlier in the slab), as the audit's support rule has it: a leaf's upper
+  pieces start where its piece below ended, so only first pieces are looked at.
+
+The orders are chosen walking the slabs in print order: for each, the order that travels
+least from where the slab before ended, over its own steps (straight lines from each exit
+to the next entry), by more than ``GAIN_MM`` against the solver's. Only chosen orders are
+checked; one that fails is struck off for its slab and the walk is made again. Each check
+is the audit's search (``nozzle.move_hits``, ``nozzle.supported_starts``) over the slab's
+pieces alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from ..geometry.nozzle import EPS_Z, Nozzle, Samples, move_hits, sample_moves, strand_strokes, supported_starts
+from .travel import Segments
+
+GAIN_MM = 1.0  # a slab leaves the solver's order only where that saves more travel than this
+PIECES_PER_BATCH = 16_384  # pieces whose segments are read at once for their ends
+
+
+def order(slab: np.ndarray, local: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segments: Segments,
+          nozzle: Nozzle, pitch_mm: float) -> tuple[np.ndarray, int]:
+    """The print order of the pieces, each slab in the order chosen for it, and how many
+    slabs left the solver's order.
+
+    ``slab`` and ``local`` are per piece in print order (sorted by slab): the slab that
+    holds the piece, which of its leaf's pieces it is (from its bottom). ``key(t)`` for t
+    below ``tours``: each piece's rank in another tour (made when asked, as a whole-path
+    array each). ``segments(p0, p1)`` gives the printed segments of pieces p0 .. p1 - 1 in
+    order (starts, ends, piece of each); ``pitch_mm``: the slabs' height, which says how
+    many slabs below may hold what supports an entry."""
+    k = len(slab)
+    if k < 2:
+        return np.arange(k), 0
+    bounds = np.flatnonzero(np.concatenate([[True], slab[1:] != slab[:-1], [True]]))
+    lo, hi = bounds[:-1], bounds[1:]
+    entry, exit_ = _ends(segments, k)
+    slab_of = np.repeat(np.arange(len(lo)), hi - lo)
+    keys = [lambda: None] + [lambda t=t: key(t) for t in range(tours)] + [lambda: _round(entry, slab_of, lo)]
+
+    def option(o: int) -> np.ndarray:
+        """Option ``o`` as a permutation of every slab's pieces: the solver's order (0), one
+        of the other tours or round the slab's centre, forwards (o even) or backwards."""
+        perm = np.arange(k) if o < 2 else np.lexsort((keys[o // 2](), slab))
+        return _backwards(perm, lo, hi, slab_of) if o % 2 else perm
+
+    n_opt = 2 * len(keys)
+    inner, first, last = np.empty((n_opt, len(lo))), np.empty((n_opt, len(lo)), np.int64), np.empty((n_opt, len(lo)), np.int64)
+    for o in range(n_opt):  # one permutation held at a time
+        perm = option(o)
+        inner[o], first[o], last[o] = _inner(perm, lo, entry, exit_), perm[lo], perm[hi - 1]
+    below = math.ceil(nozzle.joint_radius / pitch_mm) + 1  # slabs whose material may support an entry
+    struck = np.zeros((n_opt, len(lo)), bool)  # orders found not to print
+    checked = np.zeros_like(struck)
+    while True:
+        chosen = _walk(inner, first, last, entry, exit_, struck)
+        todo = np.flatnonzero((chosen > 0) & ~checked[chosen, np.arange(len(lo))])
+        if len(todo) == 0:
+            break
+        for o in np.unique(chosen[todo]):
+            perm = option(int(o))
+            for s in todo[chosen[todo] == o]:
+                a, b = lo[s], hi[s]
+                when = np.empty(b - a)
+                when[perm[a:b] - a] = np.arange(b - a)
+                checked[o, s] = True
+                struck[o, s] = not _prints(a, b, when, slab, local, segments, nozzle, below)
+    by = np.arange(k)
+    for o in np.unique(chosen[chosen > 0]):
+        perm = option(int(o))
+        mine = np.repeat(chosen == o, hi - lo)
+        by[mine] = perm[mine]
+    return by, int((chosen > 0).sum())
+
+
+def _ends(segments: Segments, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each piece's entry (its first segment's start) and exit (its last segment's end)."""
+    entry, exit_ = np.empty((k, 3)), np.empty((k, 3))
+    for p0 in range(0, k, PIECES_PER_BATCH):
+        a, b, piece = segments(p0, min(p0 + PIECES_PER_BATCH, k))
+        first = np.concatenate([[True], piece[1:] != piece[:-1]])
+        last = np.concatenate([piece[1:] != piece[:-1], [True]])
+        entry[piece[first]], exit_[piece[last]] = a[first], b[last]
+    return entry, exit_
+
+
+def _round(entry: np.ndarray, slab_of: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """Each piece's angle round the centre of its slab's entries: a tour that the solver's,
+    made for grids and blobs, lacks for a ring or a shell's wall (one step an arxel, where
+    the space-filling curve through the ring's box jumps across it)."""
+    count = np.diff(np.append(lo, len(entry)))
+    centre = np.column_stack([np.bincount(slab_of, entry[:, a]) / count for a in (0, 1)])[slab_of]
+    return np.arctan2(entry[:, 1] - centre[:, 1], entry[:, 0] - centre[:, 0])
+
+
+def _backwards(perm: np.ndarray, lo: np.ndarray, hi: np.ndarray, slab_of: np.ndarray) -> np.ndarray:
+    """``perm`` with every slab's run reversed (``slab_of``: each place's slab)."""
+    return perm[lo[slab_of] + hi[slab_of] - 1 - np.arange(len(perm))]
+
+
+def _inner(perm: np.ndarray, lo: np.ndarray, entry: np.ndarray, exit_: np.ndarray) -> np.ndarray:
+    """Per slab, the straight steps from each exit to the next entry in the order ``perm``."""
+    step = np.zeros(len(perm))
+    step[1:] = np.linalg.norm(entry[perm[1:]] - exit_[perm[:-1]], axis=1)
+    step[lo] = 0.0  # no step inside a slab leads to its first piece
+    return np.add.reduceat(step, lo)
+
+
+def _walk(inner, first, last, entry, exit_, struck) -> np.ndarray:
+    """Per slab, the option it prints in: slab by slab in print order, the one that travels
+    least from where the slab before ended (the first slab: over its own steps), among
+    those not struck off (the solver's, 0, unless another saves more than ``GAIN_MM``)."""
+    n = inner.shape[1]
+    chosen = np.zeros(n, np.int64)
+    for s in range(n):
+        cost = inner[:, s] + (np.linalg.norm(entry[first[:, s]] - exit_[last[chosen[s - 1], s - 1]], axis=1) if s else 0)
+        cost[struck[:, s]] = np.inf
+        cost[0] -= GAIN_MM
+        chosen[s] = int(np.argmin(cost))
+    return chosen
+
+
+def _prints(a: int, b: int, when: np.ndarray, slab, local, segments, nozzle, below: int) -> bool:
+    """Whether the pieces a .. b - 1 (one slab) may print at the times ``when`` (per piece,
+    from 0): the module's two rules."""
+    sa, sb, piece = segments(a, b)
+    first_seg, last_seg = strand_strokes(sa, sb, piece)
+    s_a, s_b, s_piece = sa[first_seg], sb[last_seg], piece[first_seg]
+    printed = sample_moves(s_a, s_b)
+    p_piece = s_piece[printed.move]
+    onto = np.unique(piece, return_index=True)[1]  # each piece's first segment: its entry
+    descents = onto  # a move that stays at the entry (see the module's docstring)
+    starts = np.concatenate([s_a, sa[descents]])  # strokes, then the descents onto the entries
+    ends = np.concatenate([s_b, sa[descents]])
+    m_piece = np.concatenate([s_piece, piece[descents]])
+    p_time = when[p_piece - a]
+    hit, _, _ = move_hits(nozzle, starts, ends, when[m_piece - a], Samples(printed.points, p_piece, printed.points,
+                          printed.points), p_time, groups=(m_piece, p_piece))
+    if len(hit):
+        return False
+    # Support of first pieces off the bed: by what the slabs below printed, or what the slab
+    # printed before them.
+    entries = np.flatnonzero((local[a:b] == 0) & (sa[onto, 2] > EPS_Z))
+    if len(entries) == 0:
+        return True
+    s0 = int(np.searchsorted(slab, slab[a] - below))  # the first piece of the lowest slab that may support
+    ua, ub, _ = segments(s0, a)
+    under = sample_moves(ua, ub).points
+    points = np.concatenate([under, printed.points])
+    times = np.concatenate([np.full(len(under), -1.0), p_time])
+    return bool(supported_starts(sa[onto][entries], when[entries], points, times, nozzle.joint_radius - 1e-9).all())

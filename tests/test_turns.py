@@ -1,0 +1,148 @@
+"""Turns: a slab printed in another tour, or backwards, where nothing then strikes or floats
+(``arxeld.design.turns``), and the plans they make."""
+
+import numpy as np
+import pytest
+import yaml
+
+import bruteforce as bf
+from arxeld.design import toolpath, turns
+from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
+from arxeld.job import load_job
+from arxeld.pipeline import run
+from arxeld.pluginmanager import make_plugin_manager
+from arxeld.profile import load_profile
+
+from conftest import MESHES
+
+STOCK = load_profile("anycubic-kossel")
+NOZZLE = Nozzle.from_profile(STOCK, margin=PLAN_MARGIN_MM)
+
+
+def fixture(pieces: list[tuple]):
+    """(slab, local, segments) for pieces given in slab order as (slab, local, polyline)."""
+    slab = np.array([s for s, _, _ in pieces])
+    local = np.array([lc for _, lc, _ in pieces])
+    a = [np.array(p[:-1], float) for *_, p in pieces]
+    b = [np.array(p[1:], float) for *_, p in pieces]
+    owner = np.concatenate([np.full(len(x), i) for i, x in enumerate(a)])
+    a, b = np.concatenate(a), np.concatenate(b)
+
+    def segments(p0, p1):
+        sel = (owner >= p0) & (owner < p1)
+        return a[sel], b[sel], owner[sel]
+
+    return slab, local, segments
+
+
+def prints(pieces: list[tuple], when: list[int]) -> bool:
+    """``turns._prints`` for the last slab of ``pieces`` at the times ``when``."""
+    slab, local, segments = fixture(pieces)
+    a = int(np.searchsorted(slab, slab[-1]))
+    return turns._prints(a, len(slab), np.array(when, float), slab, local, segments, NOZZLE, 2)
+
+
+def decide(pieces: list[tuple]) -> tuple[list[int], int]:
+    """``turns.order`` with no other tour: the solver's order of each slab or its reverse."""
+    slab, local, segments = fixture(pieces)
+    by, turned = turns.order(slab, local, lambda t: None, 0, segments, NOZZLE, 2.0)
+    return by.tolist(), turned
+
+
+def post(x: float, z0: float, z1: float) -> list[tuple[float, float, float]]:
+    return [(x, 0.0, z0), (x, 0.0, z1)]
+
+
+def test_a_low_stroke_printed_after_a_post_beside_it_strikes_it():
+    """1.5 mm from a 2 mm post, a stroke on the bed has the post inside its cone once the
+    post stands (the cone reaches 1.5 mm sideways 1 mm above the tip); printed first, the
+    stroke lies below the post's tip, which meets nothing."""
+    low = [(1.5, -2.0, 0.0), (1.5, 2.0, 0.0)]
+    assert prints([(0, 0, low), (0, 0, post(0, 0, 2))], [0, 1]) is True
+    assert prints([(0, 0, low), (0, 0, post(0, 0, 2))], [1, 0]) is False
+
+
+def test_a_descent_onto_an_entry_beside_a_post_counts():
+    """Y rises 0.45 mm beside a 2.8 mm post X from 1.2 mm: its stroke exempts what lies
+    within ρ of its top, all of X it could meet, so only the descent onto its entry (which
+    exempts the ball of ρ round the entry alone) meets X's top."""
+    y = [(0.45, 0.0, 1.2), (0.45, 0.0, 2.4)]
+    assert prints([(0, 1, y), (0, 0, post(0, 0, 2.8))], [1, 0]) is False
+
+
+def test_strokes_are_cut_as_the_audit_cuts_them():
+    """A stroke on the bed planned as two collinear segments is one stroke in the G-code:
+    the joint between them exempts nothing. A short stroke printed before it, 0.8 mm beside
+    that joint and 0.7 mm up, within ρ of the joint but of neither end, is struck."""
+    short = [(1.7, 0.8, 0.7), (2.3, 0.8, 0.7)]
+    assert prints([(0, 1, short), (0, 0, [(0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (4.0, 0.0, 0.0)])], [0, 1]) is False
+    assert prints([(0, 1, short), (0, 0, [(0.0, 0.0, 0.0), (4.0, 0.0, 0.0)])], [0, 1]) is False
+
+
+def test_a_first_piece_carried_by_its_slab_needs_its_carrier_first():
+    """A stroke that starts off the bed 0.2 mm up, within ρ of the end of a stroke on the bed
+    only, and runs away from it: carried when the stroke on the bed prints first, floating
+    when it prints first itself (the stroke on the bed, after it, meets it only within ρ of
+    its own end). A leaf's upper piece is carried by its own piece below, in a slab before."""
+    carrier, away = [(-4.0, 0.0, 0.0), (0.0, 0.0, 0.0)], [(1.0, 0.0, 0.2), (4.0, 0.0, 0.2)]
+    assert prints([(0, 0, carrier), (0, 0, away)], [0, 1]) is True
+    assert prints([(0, 0, carrier), (0, 0, away)], [1, 0]) is False
+    below = [(1, 0, post(0, 0, 1)), (2, 1, [(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)]), (2, 0, post(8, 0, 2))]
+    assert prints(below, [1, 0]) is True
+
+
+def test_a_slab_turns_to_start_where_the_one_below_ended():
+    """Two posts 10 mm apart in two slabs: the upper slab prints backwards, from the post the
+    lower one ended at."""
+    pieces = [(0, 0, post(0, 0, 2)), (0, 0, post(10, 0, 2)), (1, 1, post(0, 2, 4)), (1, 1, post(10, 2, 4))]
+    assert decide(pieces) == ([0, 1, 3, 2], 1)
+
+
+def test_a_slab_that_would_strike_backwards_takes_the_next_best_order():
+    """The same, with a third leaf in the upper slab: a flat stroke that starts 1 mm from the
+    second post's top (carried by it) and runs away from it. Backwards, the stroke would
+    pass the upper post printed before it, 1 mm away, so that order is struck off; the
+    next that travels least, round the slab's centre, prints the stroke first and then the
+    post beside it, which meets nothing lower than its tip."""
+    flat = [(9.0, 0.0, 2.0), (9.0, -3.0, 2.0)]
+    pieces = [(0, 0, post(0, 0, 2)), (0, 0, post(10, 0, 2)), (1, 1, post(0, 2, 4)), (1, 0, flat),
+              (1, 1, post(10, 2, 4))]
+    assert decide(pieces) == ([0, 1, 3, 4, 2], 1)
+
+
+@pytest.fixture(scope="module")
+def ulna_stock(tmp_path_factory):
+    """The bundled ulna at 130 mm, R = 8, on the stock profile: a strip of a floor, two
+    arxels wide and broken on one side, in three slabs of 8/3 mm a floor; planned with
+    turns and without."""
+    job = {"mesh": str(MESHES / "ulna.stl"), "units": "m", "scale": 0.5005, "resolution": 8,
+           "profile": "anycubic-kossel", "output": {"grid_json": False, "obj": False, "preview": False}}
+    plans = {}
+    for name in ("turns", "solver's order"):
+        folder = tmp_path_factory.mktemp(name.replace(" ", "-").replace("'", ""))
+        (folder / "job.yaml").write_text(yaml.safe_dump(job))
+        patch = pytest.MonkeyPatch()
+        if name != "turns":
+            patch.setattr(toolpath.turns, "order", lambda slab, *_: (np.arange(len(slab)), 0))
+        try:
+            report = run(load_job(folder / "job.yaml"), make_plugin_manager(entry_points=False), folder)
+        finally:
+            patch.undo()
+        plans[name] = (report, (folder / "print.gcode").read_text())
+    return plans
+
+
+def test_turns_cut_the_travel_and_print_clean(ulna_stock):
+    """The same solve, with some slabs turned: the same printed length, less travel per
+    printed mm, and both the audit and the independent brute-force checker find nothing in
+    the whole file."""
+    (turned, text), (kept, _) = ulna_stock["turns"], ulna_stock["solver's order"]
+    assert turned["solve"] == kept["solve"]
+    assert turned["path"]["turned_slabs"] > 3 and kept["path"]["turned_slabs"] == 0
+    assert turned["path"]["travels"] == kept["path"]["travels"]
+    assert abs(turned["path"]["printed_mm"] - kept["path"]["printed_mm"]) < 1e-6 * kept["path"]["printed_mm"]
+    assert turned["path"]["travel_mm"] < 0.85 * kept["path"]["travel_mm"]
+    clean = {"collisions": 0, "floating": 0, "outside": 0, "below_floor": 0, "first": []}
+    assert turned["audit"] | {"first": []} == clean
+    rep = bf.check_gcode(text, STOCK)
+    assert rep.moves > 800 and not rep.collisions and not rep.unsupported, bf.describe(rep)
