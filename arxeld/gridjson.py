@@ -89,9 +89,10 @@ def write_grid_json(grid: Grid, path: Path, chunk: int = 100_000, progress=None)
 
 def write_grid_npz(grid: Grid, path: Path) -> None:
     """The grid as compressed arrays: base, level, index and every registered field, and,
-    after a toolpath, every leaf's commanded strokes: the leaf at print position i owns
-    ``stroke_points[stroke_pptr[i]:stroke_pptr[i + 1]]`` (grid frame, mm), leaf row
-    ``stroke_rows[i]``, with ``stroke_kind`` per segment (``arxeld.design.grammar.KINDS``)."""
+    after a toolpath, every leaf's commanded strokes: the i-th leaf in the solver's order,
+    leaf row ``stroke_rows[i]``, owns ``stroke_points[stroke_pptr[i]:stroke_pptr[i + 1]]``
+    (grid frame, mm), with ``stroke_kind`` per segment (``arxeld.design.grammar.KINDS``);
+    ``field_order`` is the order printed, which turned slabs change (``arxeld.design.turns``)."""
     leaves = grid.leaves
     meta = {"resolution_mm": grid.resolution_mm, "origin_mm": [float(v) for v in grid.origin_mm],
             "shape": list(grid.shape), "regions": grid.regions, "materials": grid.materials}

@@ -182,6 +182,18 @@ class Profile(_Strict):
                              f"must exceed half the line width plus {PLAN_MARGIN_MM:g} mm")
         return self
 
+    @model_validator(mode="after")
+    def _travel_clears(self):
+        # A travel that cannot go straight goes over everything printed, clearance_mm above the
+        # highest point; the strand there is as wide as the line, so any lower the tip sweeps
+        # through its top (the audit's rule: a strand within half a line width below the tip).
+        half = self.wire.line_width_mm / 2
+        if self.nozzle.clearance_mm < half:
+            raise ValueError(f"nozzle.clearance_mm ({self.nozzle.clearance_mm:g}) is less than half the line width "
+                             f"({half:g} mm): a travel over printed material would sweep through its top strand; "
+                             f"give at least {half:g}")
+        return self
+
     @property
     def tallest_beside_tip_mm(self) -> float:
         """The tallest printed material that may stand beside the tip anywhere under the head:

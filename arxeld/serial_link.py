@@ -295,6 +295,21 @@ class SerialLink:
             return
         select.select([fd], [], [], timeout)
 
+    def _turn(self) -> list:
+        """One turn of the loop: send what the protocol has, wait for the port (at most until
+        the protocol's next deadline, or 50 ms), hand it what came, and return its events."""
+        proto = self.protocol
+        now = time.monotonic()
+        with self._lock:
+            self._flush_out()
+            deadline = proto.next_deadline()
+        self._wait_readable(0.05 if deadline is None else min(max(deadline - now, 0.0), 0.05))
+        waiting = self.port.in_waiting
+        data = self.port.read(waiting) if waiting else b""
+        now = time.monotonic()
+        with self._lock:
+            return proto.receive_data(data, now) + proto.poll(now)
+
     def run_job(self, commands: Iterable[str], on_progress: Callable[[LinkStats], None] | None = None,
                 total: int | None = None) -> JobResult:
         """Connect, resynchronise, stream ``commands`` and return how it ended.
@@ -312,19 +327,13 @@ class SerialLink:
         outcome: tuple[bool, str | None] | None = None
         try:
             while outcome is None:
-                now = time.monotonic()
                 with self._lock:
                     if self._cancel is not None:
                         proto.cancel(self._cancel)
                         outcome = (False, self._cancel)
-                    self._flush_out()
-                    deadline = proto.next_deadline()
-                self._wait_readable(0.05 if deadline is None else min(max(deadline - now, 0.0), 0.05))
-                waiting = self.port.in_waiting
-                data = self.port.read(waiting) if waiting else b""
+                events = self._turn()
                 now = time.monotonic()
                 with self._lock:
-                    events = proto.receive_data(data, now) + proto.poll(now)
                     if not started and any(isinstance(e, Ready) for e in events):
                         started = True
                         t_job = now
@@ -342,6 +351,13 @@ class SerialLink:
                     outcome = (False, proto.abort_reason or f"link {proto.state}")
                 if on_progress is not None:
                     on_progress(proto.stats)
+            # A firmware that rebooted mid-job gets its heaters off again once back in step.
+            give_up = time.monotonic() + proto.settings.connect_timeout_s
+            while proto.owes_heaters_off and proto.state not in (LinkState.HALTED, LinkState.CLOSED) \
+                    and time.monotonic() < give_up:
+                for event in self._turn():
+                    if isinstance(event, FirmwareSaid):
+                        self.log(event.text)
             with self._lock:
                 self._flush_out()  # heaters off after an abort
                 self.port.flush()  # drain: a close right after must not drop these bytes

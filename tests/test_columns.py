@@ -129,6 +129,26 @@ def test_a_descent_onto_a_piece_between_counts():
     assert decide([(0, post(0, 0, 2)), (1, [(0.45, 0.0, 1.2), (0.45, 0.0, 2.4)]), (0, post(0, 2, 2.8))])[0] is False
 
 
+def test_a_piece_between_is_cut_as_the_audit_cuts_it():
+    """Z, printed between X's pieces, runs 4 mm on the bed as two collinear segments, one
+    stroke in the G-code: its joint exempts nothing. X's upper piece stands 0.5 mm beside
+    that joint, within ρ of it but of neither end, and Z's cone reaches it: X keeps slab
+    order, as it does beside Z planned whole."""
+    x0, x1 = post(0.5, 0, 0.6), post(0.5, 0.6, 0.8)
+    for z in ([(0.0, -2.0, 0.0), (0.0, 0.0, 0.0), (0.0, 2.0, 0.0)], [(0.0, -2.0, 0.0), (0.0, 2.0, 0.0)]):
+        assert decide([(0, x0), (1, z), (0, x1)]) == [False, False]
+
+
+def test_the_rise_off_a_piece_between_counts():
+    """Z, printed between X's pieces in slab order, runs 0.5 mm on the bed to its exit; X's
+    upper piece stands 0.92 to 0.98 mm up, 0.1 mm from Z's start: within ρ (1 mm) of Z's
+    start, so Z's stroke and its descent exempt it, but not of Z's exit, whose rise the
+    cone carries up to it. A column would stand there before Z: X keeps slab order."""
+    z = [(-0.5, 0.0, 0.0), (0.0, 0.0, 0.0)]
+    assert decide([(0, post(-0.4, 0, 0.92)), (1, z), (0, post(-0.4, 0.92, 0.98))]) == [False, False]
+    assert decide([(0, post(-0.4, 0, 0.92)), (0, post(-0.4, 0.92, 0.98))]) == [True]
+
+
 @pytest.fixture(scope="module")
 def metacarpal_needle(tmp_path_factory):
     """The metacarpal at 50 mm, R = 4 with a level-1 sphere, on the needle profile: 4 mm

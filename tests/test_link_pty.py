@@ -92,13 +92,23 @@ def test_busy_long_commands_through_a_real_tty():
     assert server.firmware.overruns == 0
 
 
+def _after_resync(executed: list[str]) -> list[str]:
+    """What the firmware ran after the host's last handshake (M110 N0)."""
+    return executed[max((i for i, c in enumerate(executed) if c == "M110 N0"), default=len(executed)) + 1:]
+
+
 def test_firmware_reset_mid_job_aborts_and_turns_the_heaters_off():
+    """At the reboot the host sends heaters off at once, and again, numbered, once the link
+    is in step: lines still in flight meet the fresh firmware as line errors, and the mock's
+    drain (Marlin's) at each took the first pair now and then (3 runs in 30)."""
     result, server = stream("baud=1000000&speedup=1000&reset_at=300", moves(1000),
-                            until=lambda server: "M140 S0" in server.executed)
+                            until=lambda server: "M140 S0" in _after_resync(server.executed))
     assert not result.finished and "restarted" in result.reason
     assert server.firmware.resets == 2  # on open, and the injected one
     last_move = max(i for i, c in enumerate(server.executed) if c.startswith("G1"))
-    assert server.executed[last_move + 1:last_move + 3] == ["M104 S0", "M140 S0"], server.executed[-6:]
+    after = server.executed[last_move + 1:]
+    assert _after_resync(after)[:2] == ["M104 S0", "M140 S0"], after
+    assert set(after[:2]) <= {"M104 S0", "M140 S0", "M110 N0"}, after  # the first pair, unless drained
     assert len([c for c in job_commands(server) if c.startswith("G1")]) < 300
 
 

@@ -97,3 +97,23 @@ def test_a_bad_head_polygon_is_one_line_and_exit_2(polygon, words, tmp_path):
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and words in lines[0], r.stderr
 
+
+
+def test_a_travel_clearance_under_half_a_strand_is_refused_and_half_a_strand_plans_clean(tmp_path):
+    """A travel over everything printed goes ``clearance_mm`` above its top: under half the
+    line width the tip sweeps through the top strand (a ring at R = 6 failed its own audit
+    with 24 collisions at 0), so such a profile is refused in one line; at half the line
+    width the same ring plans with a clean audit."""
+    text = builtin_path("anycubic-kossel").read_text()
+    assert "  clearance_mm: 1.0\n" in text
+    (tmp_path / "p.yaml").write_text(text.replace("  clearance_mm: 1.0\n", "  clearance_mm: 0.1\n"))
+    r = run_cli("profiles", "validate", tmp_path / "p.yaml")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "less than half the line width (0.2 mm)" in lines[0], r.stderr
+    import trimesh
+    trimesh.creation.torus(major_radius=20.0, minor_radius=3.0).export(tmp_path / "ring.stl")
+    (tmp_path / "p.yaml").write_text(text.replace("  clearance_mm: 1.0\n", "  clearance_mm: 0.2\n"))
+    (tmp_path / "job.yaml").write_text("mesh: ring.stl\nunits: mm\nresolution: 6\nprofile: p.yaml\n"
+                                       "output: {grid_json: false, obj: false, preview: false}\n")
+    planned = run_cli("plan", tmp_path / "job.yaml", "--out", tmp_path / "out")
+    assert planned.returncode == 0 and "audit clean" in planned.stdout, planned.stderr

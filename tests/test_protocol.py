@@ -531,6 +531,10 @@ def test_start_mid_job_is_a_firmware_reset():
     out = host.data_to_send(0.5)
     assert out == b"M104 S0\nM140 S0\n" + SYNC + SYNC
     assert host.state != "printing"
+    # Lines in flight meet the rebooted firmware as line errors, whose drain may take those
+    # two: once in step again, the heaters are commanded off again, numbered.
+    host.receive_data(b"ok\n", 0.6)
+    assert host.data_to_send(0.6).startswith(L.numbered(1, "M104 S0") + L.numbered(2, "M140 S0") + L.numbered(3, "M115"))
 
 
 def test_halt_ends_the_job():

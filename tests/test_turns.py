@@ -20,11 +20,10 @@ NOZZLE = Nozzle.from_profile(STOCK, margin=PLAN_MARGIN_MM)
 
 
 def fixture(pieces: list[tuple]):
-    """(slab, local, segments) for pieces given in slab order as (slab, local, polyline)."""
-    slab = np.array([s for s, _, _ in pieces])
-    local = np.array([lc for _, lc, _ in pieces])
-    a = [np.array(p[:-1], float) for *_, p in pieces]
-    b = [np.array(p[1:], float) for *_, p in pieces]
+    """(slab, segments) for pieces given in slab order as (slab, polyline)."""
+    slab = np.array([s for s, _ in pieces])
+    a = [np.array(p[:-1], float) for _, p in pieces]
+    b = [np.array(p[1:], float) for _, p in pieces]
     owner = np.concatenate([np.full(len(x), i) for i, x in enumerate(a)])
     a, b = np.concatenate(a), np.concatenate(b)
 
@@ -32,20 +31,20 @@ def fixture(pieces: list[tuple]):
         sel = (owner >= p0) & (owner < p1)
         return a[sel], b[sel], owner[sel]
 
-    return slab, local, segments
+    return slab, segments
 
 
 def prints(pieces: list[tuple], when: list[int]) -> bool:
     """``turns._prints`` for the last slab of ``pieces`` at the times ``when``."""
-    slab, local, segments = fixture(pieces)
+    slab, segments = fixture(pieces)
     a = int(np.searchsorted(slab, slab[-1]))
-    return turns._prints(a, len(slab), np.array(when, float), slab, local, segments, NOZZLE, 2)
+    return turns._prints(a, len(slab), np.array(when, float), slab, segments, NOZZLE, 2)
 
 
 def decide(pieces: list[tuple]) -> tuple[list[int], int]:
     """``turns.order`` with no other tour: the solver's order of each slab or its reverse."""
-    slab, local, segments = fixture(pieces)
-    by, turned = turns.order(slab, local, lambda t: None, 0, segments, NOZZLE, 2.0)
+    slab, segments = fixture(pieces)
+    by, turned = turns.order(slab, lambda t: None, 0, segments, NOZZLE, 2.0)
     return by.tolist(), turned
 
 
@@ -58,8 +57,8 @@ def test_a_low_stroke_printed_after_a_post_beside_it_strikes_it():
     post stands (the cone reaches 1.5 mm sideways 1 mm above the tip); printed first, the
     stroke lies below the post's tip, which meets nothing."""
     low = [(1.5, -2.0, 0.0), (1.5, 2.0, 0.0)]
-    assert prints([(0, 0, low), (0, 0, post(0, 0, 2))], [0, 1]) is True
-    assert prints([(0, 0, low), (0, 0, post(0, 0, 2))], [1, 0]) is False
+    assert prints([(0, low), (0, post(0, 0, 2))], [0, 1]) is True
+    assert prints([(0, low), (0, post(0, 0, 2))], [1, 0]) is False
 
 
 def test_a_descent_onto_an_entry_beside_a_post_counts():
@@ -67,34 +66,45 @@ def test_a_descent_onto_an_entry_beside_a_post_counts():
     within ρ of its top, all of X it could meet, so only the descent onto its entry (which
     exempts the ball of ρ round the entry alone) meets X's top."""
     y = [(0.45, 0.0, 1.2), (0.45, 0.0, 2.4)]
-    assert prints([(0, 1, y), (0, 0, post(0, 0, 2.8))], [1, 0]) is False
+    assert prints([(0, y), (0, post(0, 0, 2.8))], [1, 0]) is False
+
+
+def test_the_rise_off_an_exit_counts():
+    """P runs on the bed to its exit at the origin; Y, a 1.1 mm post 1.3 mm back along P, lies
+    wholly within ρ of P's start, so P's stroke exempts it, but the rise off P's exit meets
+    it when Y printed first (found by a reviewer: the audit and the brute-force checker
+    both flag that order). In the solver's order, Y last, nothing meets anything."""
+    p, q, y = [(-1.5, 0.0, 0.0), (0.0, 0.0, 0.0)], post(10, 0, 2), post(-1.3, 0, 1.1)
+    assert prints([(0, p), (0, q), (0, y)], [0, 1, 2]) is True
+    assert prints([(0, p), (0, q), (0, y)], [1, 2, 0]) is False
 
 
 def test_strokes_are_cut_as_the_audit_cuts_them():
     """A stroke on the bed planned as two collinear segments is one stroke in the G-code:
-    the joint between them exempts nothing. A short stroke printed before it, 0.8 mm beside
-    that joint and 0.7 mm up, within ρ of the joint but of neither end, is struck."""
-    short = [(1.7, 0.8, 0.7), (2.3, 0.8, 0.7)]
-    assert prints([(0, 1, short), (0, 0, [(0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (4.0, 0.0, 0.0)])], [0, 1]) is False
-    assert prints([(0, 1, short), (0, 0, [(0.0, 0.0, 0.0), (4.0, 0.0, 0.0)])], [0, 1]) is False
+    the joint between them exempts nothing. A short stroke printed before it (on a post of
+    the slab below), 0.8 mm beside that joint and 0.7 mm up, within ρ of the joint but of
+    neither end, is struck."""
+    under, short = [(1.7, 0.8, 0.0), (1.7, 0.8, 0.7)], [(1.7, 0.8, 0.7), (2.3, 0.8, 0.7)]
+    for bed in ([(0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (4.0, 0.0, 0.0)], [(0.0, 0.0, 0.0), (4.0, 0.0, 0.0)]):
+        assert prints([(0, under), (1, short), (1, bed)], [0, 1]) is False
 
 
 def test_a_first_piece_carried_by_its_slab_needs_its_carrier_first():
     """A stroke that starts off the bed 0.2 mm up, within ρ of the end of a stroke on the bed
     only, and runs away from it: carried when the stroke on the bed prints first, floating
     when it prints first itself (the stroke on the bed, after it, meets it only within ρ of
-    its own end). A leaf's upper piece is carried by its own piece below, in a slab before."""
+    its own end). A leaf's upper piece is carried by its own piece below, a slab before."""
     carrier, away = [(-4.0, 0.0, 0.0), (0.0, 0.0, 0.0)], [(1.0, 0.0, 0.2), (4.0, 0.0, 0.2)]
-    assert prints([(0, 0, carrier), (0, 0, away)], [0, 1]) is True
-    assert prints([(0, 0, carrier), (0, 0, away)], [1, 0]) is False
-    below = [(1, 0, post(0, 0, 1)), (2, 1, [(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)]), (2, 0, post(8, 0, 2))]
+    assert prints([(0, carrier), (0, away)], [0, 1]) is True
+    assert prints([(0, carrier), (0, away)], [1, 0]) is False
+    below = [(1, post(0, 0, 1)), (2, [(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)]), (2, post(8, 0, 2))]
     assert prints(below, [1, 0]) is True
 
 
 def test_a_slab_turns_to_start_where_the_one_below_ended():
     """Two posts 10 mm apart in two slabs: the upper slab prints backwards, from the post the
     lower one ended at."""
-    pieces = [(0, 0, post(0, 0, 2)), (0, 0, post(10, 0, 2)), (1, 1, post(0, 2, 4)), (1, 1, post(10, 2, 4))]
+    pieces = [(0, post(0, 0, 2)), (0, post(10, 0, 2)), (1, post(0, 2, 4)), (1, post(10, 2, 4))]
     assert decide(pieces) == ([0, 1, 3, 2], 1)
 
 
@@ -105,8 +115,8 @@ def test_a_slab_that_would_strike_backwards_takes_the_next_best_order():
     next that travels least, round the slab's centre, prints the stroke first and then the
     post beside it, which meets nothing lower than its tip."""
     flat = [(9.0, 0.0, 2.0), (9.0, -3.0, 2.0)]
-    pieces = [(0, 0, post(0, 0, 2)), (0, 0, post(10, 0, 2)), (1, 1, post(0, 2, 4)), (1, 0, flat),
-              (1, 1, post(10, 2, 4))]
+    pieces = [(0, post(0, 0, 2)), (0, post(10, 0, 2)), (1, post(0, 2, 4)), (1, flat),
+              (1, post(10, 2, 4))]
     assert decide(pieces) == ([0, 1, 3, 4, 2], 1)
 
 

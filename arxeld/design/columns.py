@@ -12,11 +12,12 @@ where, under the nozzle model with the planner's margin and the strand (as the s
 checks strokes):
 
 * no nozzle position of a piece printed between its first piece and an upper piece in slab
-  order strikes that upper piece: neither along the piece's strokes nor on the descent onto
-  its entry (a descent exempts only what lies within ρ of the entry, a stroke also what lies
-  within ρ of its end, so the strokes alone would not do). A travel's rise is as clear as
-  the exit it leaves (the cone rises with the tip), and ``travel.heights`` chooses every
-  travel's height on the final order;
+  order strikes that upper piece: neither along the piece's strokes (cut as the audit cuts
+  them) nor on the descent onto its entry nor on the rise off its exit (each searched as a
+  move that stays there, exempting only the ball of ρ round it: a stroke also exempts what
+  lies within ρ of its other end, so the strokes alone would not do, and the rise's top
+  moves with its height). ``travel.heights`` chooses every travel's height on the final
+  order;
 * its strand, read as the audit reads G-code, stays clear: where its pieces join, the last
   stroke of one and the first of the next are one straight stroke when they run on in one
   direction (a post's rise), and the slab boundary inside it no longer exempts what lies
@@ -78,20 +79,22 @@ def _struck(leaf, local, floor, segments, nozzle, first, multi) -> np.ndarray:
 
 def _between(a, b, piece, leaf, local, first, nozzle, struck) -> None:
     """Mark the leaves whose upper pieces a piece of another leaf printed between would
-    strike: every piece's strokes and the descent onto its entry against the upper pieces,
-    each of the time of its leaf's first piece (so a piece meets what lies after that
-    first piece), then kept where the piece comes before the upper piece in slab order.
-    A descent meets nothing its lowest position, the entry, does not (the cone and the head
-    rise with the tip), and exempts only what lies within ρ of it: a move that stays at the
-    entry is searched."""
+    strike: every piece's strokes, the descent onto its entry and the rise off its exit
+    against the upper pieces, each of the time of its leaf's first piece (so a piece meets
+    what lies after that first piece), then kept where the piece comes before the upper
+    piece in slab order. A vertical move meets nothing its lowest position does not (the
+    cone and the head rise with the tip); a move that stays at the entry, or the exit, is
+    searched, exempting only the ball of ρ round it."""
     upper = local[piece] > 0
     smp = sample_moves(a[upper], b[upper])
     u = piece[upper][smp.move]  # the upper piece of each printed sample
     printed = Samples(smp.points, u, smp.points, smp.points)  # move_hits reads a point and its time only
+    first_seg, last_seg = strand_strokes(a, b, piece)  # each piece's strokes, as the audit cuts them
     onto = np.unique(piece, return_index=True)[1]  # each piece's first segment
-    starts = np.concatenate([a, a[onto]])  # strokes, then descents
-    ends = np.concatenate([b, a[onto]])
-    y_all = np.concatenate([piece, piece[onto]])
+    off = np.flatnonzero(np.concatenate([piece[1:] != piece[:-1], [True]]))  # and its last
+    starts = np.concatenate([a[first_seg], a[onto], b[off]])  # strokes, descents, rises
+    ends = np.concatenate([b[last_seg], a[onto], b[off]])
+    y_all = np.concatenate([piece[first_seg], piece[onto], piece[off]])
     hit, _, q = move_hits(nozzle, starts, ends, y_all.astype(np.float64), printed, first[leaf[u]] + 0.5,
                           groups=(leaf[y_all], leaf[u]))
     y, x = y_all[hit], u[q]

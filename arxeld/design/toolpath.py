@@ -3,7 +3,8 @@
 Leaves are taken with their placed commanded strokes (``wire.LeafStrokes``, from the same
 templates the solver proved), piece by piece in print order (slab by slab, see
 ``wire.Templates``; where a floor may stand beside the tip whole, a leaf's pieces one
-after another wherever nothing between them in slab order comes near, ``columns``), the
+after another wherever nothing between them in slab order comes near, ``columns``;
+elsewhere each slab in the order of the tours that travels least and prints, ``turns``), the
 object centred on the bed at the delta's origin with its lowest floor on the bed. Before
 each piece that does not go on from its leaf's last one the nozzle retracts (beyond the
 profile's minimum travel), rises, moves over and comes straight down: only
@@ -63,7 +64,7 @@ class Pieces:
     offset: np.ndarray  # (3,) grid frame to printer frame
     first_pt: np.ndarray  # (k,) index in strokes.points of each piece's entry (its exit: first_pt + seg_n)
     seg_n: np.ndarray  # (k,) segments of each piece; its first segment is first_pt - pos
-    pos: np.ndarray  # (k,) print position of the piece's leaf (strokes.rows[pos] is the leaf)
+    pos: np.ndarray  # (k,) the piece's leaf's place in the solver's order (strokes.rows[pos] is the leaf)
     local: np.ndarray  # (k,) int32: which piece of that leaf, counted from its bottom
     rise: np.ndarray  # (k,) height the travel before the piece rises to (unused for piece 0)
     arrive: np.ndarray  # (k,) height it moves over at, above the entry
@@ -76,7 +77,8 @@ class Pieces:
     @classmethod
     def of(cls, grid, profile) -> "Pieces":
         """Plan the pieces in print order: slab by slab, in each slab the leaves in solved order,
-        the leaves that may print as columns each at its first piece (``columns.order``), and the
+        the leaves that may print as columns each at its first piece (``columns.order``) or,
+        where columns are not tried, each slab in the order ``turns.order`` chooses, and the
         height of every travel (``travel.heights``). Arrays over pieces, the leaves'
         segments a batch of pieces at a time; no loop over leaves or moves."""
         wire, clearance = profile.wire, profile.nozzle.clearance_mm
@@ -115,13 +117,13 @@ class Pieces:
                    np.zeros(k + 1, np.int64), np.full(k + 1, np.inf), np.zeros(k, bool))
         nozzle = Nozzle.from_profile(profile, margin=PLAN_MARGIN_MM)
         # Under a head lower than the floor, any later neighbour strikes a column: not tried.
-        # Elsewhere a slab may run its tour backwards (``turns``).
+        # There a slab may print in another tour, or backwards (``turns``).
         if grid.resolution_mm <= profile.tallest_beside_tip_mm and (local_p > 0).any():
             by, path.joined = columns.order(pos_p, local_p, floor_p, path.segments, nozzle)
         else:
-            ranks = tour_ranks(layout.origin, layout.width, layout.base_ijk)[0][:, st.rows]  # by print position
-            by, path.turned = turns.order(slab_p, local_p, lambda t: ranks[t][pos_p], len(ranks), path.segments,
-                                          nozzle, layout.slab * layout.unit_mm)
+            ranks = tour_ranks(layout.origin, layout.width, layout.base_ijk)[0][:, st.rows]  # by place (pos)
+            by, path.turned = turns.order(slab_p, lambda t: ranks[t][pos_p], len(ranks), path.segments, nozzle,
+                                          layout.slab * layout.unit_mm)
             del ranks
         for name in ("first_pt", "seg_n", "pos", "local"):
             setattr(path, name, getattr(path, name)[by])

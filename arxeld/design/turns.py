@@ -15,12 +15,15 @@ slab takes another order only where, in that order, under the nozzle model with 
 planner's margin and the strand (as the solver checks strokes):
 
 * no nozzle position of a piece meets a piece of the slab printed before it: neither along
-  its strokes, cut as the audit cuts them, nor on the descent onto its entry (a descent
-  meets nothing its lowest position, the entry, does not, and exempts only the ball of ρ
-  round it, as ``columns`` checks it); and
+  its strokes, cut as the audit cuts them, nor on the descent onto its entry, nor on the
+  rise off its exit. A vertical move meets nothing its lowest position does not (the cone
+  and the head rise with the tip), and exempts the balls of ρ round its two ends: a move
+  that stays at the entry, or at the exit, exempts only that one ball, so it meets all
+  that the descent, or the rise of any height, may meet (a rise is not as clear as the
+  stroke it leaves: the stroke also exempts what lies within ρ of its start); and
 * every piece's entry that is not on the bed lies within ρ of material printed before it
-  (below, or earlier in the slab), as the audit's support rule has it: a leaf's upper
-  pieces start where its piece below ended, so only first pieces are looked at.
+  (in the few slabs below that may reach it, or earlier in the slab), as the audit's
+  support rule has it (a leaf's upper piece starts where its piece below ended).
 
 The orders are chosen walking the slabs in print order: for each, the order that travels
 least from where the slab before ended, over its own steps (straight lines from each exit
@@ -44,13 +47,12 @@ GAIN_MM = 1.0  # a slab leaves the solver's order only where that saves more tra
 PIECES_PER_BATCH = 16_384  # pieces whose segments are read at once for their ends
 
 
-def order(slab: np.ndarray, local: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segments: Segments,
-          nozzle: Nozzle, pitch_mm: float) -> tuple[np.ndarray, int]:
+def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segments: Segments, nozzle: Nozzle,
+          pitch_mm: float) -> tuple[np.ndarray, int]:
     """The print order of the pieces, each slab in the order chosen for it, and how many
     slabs left the solver's order.
 
-    ``slab`` and ``local`` are per piece in print order (sorted by slab): the slab that
-    holds the piece, which of its leaf's pieces it is (from its bottom). ``key(t)`` for t
+    ``slab``: per piece in print order (sorted by it), the slab that holds the piece. ``key(t)`` for t
     below ``tours``: each piece's rank in another tour (made when asked, as a whole-path
     array each). ``segments(p0, p1)`` gives the printed segments of pieces p0 .. p1 - 1 in
     order (starts, ends, piece of each); ``pitch_mm``: the slabs' height, which says how
@@ -90,7 +92,7 @@ def order(slab: np.ndarray, local: np.ndarray, key: Callable[[int], np.ndarray],
                 when = np.empty(b - a)
                 when[perm[a:b] - a] = np.arange(b - a)
                 checked[o, s] = True
-                struck[o, s] = not _prints(a, b, when, slab, local, segments, nozzle, below)
+                struck[o, s] = not _prints(a, b, when, slab, segments, nozzle, below)
     by = np.arange(k)
     for o in np.unique(chosen[chosen > 0]):
         perm = option(int(o))
@@ -146,7 +148,7 @@ def _walk(inner, first, last, entry, exit_, struck) -> np.ndarray:
     return chosen
 
 
-def _prints(a: int, b: int, when: np.ndarray, slab, local, segments, nozzle, below: int) -> bool:
+def _prints(a: int, b: int, when: np.ndarray, slab, segments, nozzle, below: int) -> bool:
     """Whether the pieces a .. b - 1 (one slab) may print at the times ``when`` (per piece,
     from 0): the module's two rules."""
     sa, sb, piece = segments(a, b)
@@ -155,18 +157,19 @@ def _prints(a: int, b: int, when: np.ndarray, slab, local, segments, nozzle, bel
     printed = sample_moves(s_a, s_b)
     p_piece = s_piece[printed.move]
     onto = np.unique(piece, return_index=True)[1]  # each piece's first segment: its entry
-    descents = onto  # a move that stays at the entry (see the module's docstring)
-    starts = np.concatenate([s_a, sa[descents]])  # strokes, then the descents onto the entries
-    ends = np.concatenate([s_b, sa[descents]])
-    m_piece = np.concatenate([s_piece, piece[descents]])
+    off = np.flatnonzero(np.concatenate([piece[1:] != piece[:-1], [True]]))  # each piece's last: its exit
+    descents, rises = onto, off  # moves that stay at the entry, at the exit (see the module's docstring)
+    stay = np.concatenate([sa[descents], sb[rises]])
+    starts, ends = np.concatenate([s_a, stay]), np.concatenate([s_b, stay])  # strokes, descents, rises
+    m_piece = np.concatenate([s_piece, piece[descents], piece[rises]])
     p_time = when[p_piece - a]
     hit, _, _ = move_hits(nozzle, starts, ends, when[m_piece - a], Samples(printed.points, p_piece, printed.points,
                           printed.points), p_time, groups=(m_piece, p_piece))
     if len(hit):
         return False
-    # Support of first pieces off the bed: by what the slabs below printed, or what the slab
-    # printed before them.
-    entries = np.flatnonzero((local[a:b] == 0) & (sa[onto, 2] > EPS_Z))
+    # Support of entries off the bed: by what the slabs below printed (a leaf's piece below
+    # ends where its next one starts), or what the slab printed before them.
+    entries = np.flatnonzero(sa[onto, 2] > EPS_Z)
     if len(entries) == 0:
         return True
     s0 = int(np.searchsorted(slab, slab[a] - below))  # the first piece of the lowest slab that may support

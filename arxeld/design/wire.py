@@ -165,7 +165,7 @@ PER_SEGMENT = ("flow", "speed", "retract_after", "piece")  # what a segment take
 class LeafStrokes:
     """Every leaf's commanded strokes, placed, in one segment array with offsets.
 
-    Leaf ``rows[i]`` (the i-th in print order) owns points ``points[pptr[i]:pptr[i + 1]]``
+    Leaf ``rows[i]`` (the i-th in the solver's order) owns points ``points[pptr[i]:pptr[i + 1]]``
     (grid frame, mm) and segments ``kind[sptr[i]:sptr[i + 1]]``, with ``sptr[i] = pptr[i] - i``:
     variable length per leaf, no Python object per leaf. Written to grid.npz when G-code is
     made. A segment's flow, speed, retract_after and piece are its template's, so they are
@@ -174,7 +174,7 @@ class LeafStrokes:
     plan's whole life.
     """
 
-    rows: np.ndarray  # (n,) leaf row at each print position
+    rows: np.ndarray  # (n,) leaf row at each place in the solver's order
     pptr: np.ndarray  # (n + 1,) int64
     points: np.ndarray  # (P, 3)
     kind: np.ndarray  # (P - n,) int8

@@ -226,6 +226,8 @@ class HostProtocol:
         self._consecutive_timeouts = 0
         self._long_in_flight = 0
         self._autoreport = False
+        self._heaters_off_when_synced = False  # a reboot mid-job: heaters off again once in step
+        self._heaters_off_sent = False  # and they went out: answered once nothing is in flight
         # The congestion window, in lines in flight (None: only the byte window counts).
         # Marlin empties its RX buffer at every line error (gcode_line_error), so every
         # line behind a rejected one is lost, and the part of one that had arrived turns
@@ -289,6 +291,13 @@ class HostProtocol:
         self._transition("resume")
         self._check_done()
         return self._take_events()
+
+    @property
+    def owes_heaters_off(self) -> bool:
+        """A firmware that rebooted mid-job is still owed its heaters off: not yet sent once
+        the link was in step again, or sent and not yet answered (with whatever else is in
+        flight). Whoever drives the link after such an abort goes on until this is false."""
+        return self._heaters_off_when_synced or (self._heaters_off_sent and bool(self._in_flight or self._host_queue))
 
     @property
     def paused(self) -> bool:
@@ -404,6 +413,10 @@ class HostProtocol:
             case L.Start():
                 if self.state in _JOB_STATES:
                     self._abort("the firmware restarted mid-job (it sent 'start'); its state is lost")
+                    # Lines still in flight reach the rebooted firmware as line errors, and
+                    # Marlin's drain at each may take the heaters-off just sent with them:
+                    # they are commanded again, numbered, once the link is in step.
+                    self._heaters_off_when_synced, self._heaters_off_sent = True, False
                 if self.state in (S.SYNCING, S.READY):
                     self._transition("resync")
                     self._t_sync_start = now
@@ -453,6 +466,10 @@ class HostProtocol:
             # The first ok answers the first M110; the second M110's ok (if the firmware
             # does not drop it as a duplicate) is counted like any other.
             self._transition("synced")
+            if self._heaters_off_when_synced:
+                self._heaters_off_when_synced, self._heaters_off_sent = False, True
+                for command in _HEATERS_OFF.decode().splitlines():
+                    self.send_command(command)
             self.send_command("M115")
             self._events.append(Ready())
         self._check_done()
