@@ -77,6 +77,7 @@ def test_the_rise_off_an_exit_counts():
     p, q, y = [(-1.5, 0.0, 0.0), (0.0, 0.0, 0.0)], post(10, 0, 2), post(-1.3, 0, 1.1)
     assert prints([(0, p), (0, q), (0, y)], [0, 1, 2]) is True
     assert prints([(0, p), (0, q), (0, y)], [1, 2, 0]) is False
+    assert prints([(0, q), (0, y), (0, p)], [2, 0, 1]) is False  # P last in slab order: its rise too
 
 
 def test_strokes_are_cut_as_the_audit_cuts_them():

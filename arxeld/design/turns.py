@@ -162,9 +162,9 @@ def _prints(a: int, b: int, when: np.ndarray, slab, segments, nozzle, below: int
     stay = np.concatenate([sa[descents], sb[rises]])
     starts, ends = np.concatenate([s_a, stay]), np.concatenate([s_b, stay])  # strokes, descents, rises
     m_piece = np.concatenate([s_piece, piece[descents], piece[rises]])
-    p_time = when[p_piece - a]
+    p_time = when[p_piece - a]  # a piece's moves meet only what is older: never its own points
     hit, _, _ = move_hits(nozzle, starts, ends, when[m_piece - a], Samples(printed.points, p_piece, printed.points,
-                          printed.points), p_time, groups=(m_piece, p_piece))
+                          printed.points), p_time)
     if len(hit):
         return False
     # Support of entries off the bed: by what the slabs below printed (a leaf's piece below
