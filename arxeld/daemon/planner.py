@@ -176,7 +176,8 @@ class Planner:
             output = self._log_output(job_id, attempt)
             if exitcode != 0:
                 err = attempt / ERROR_TXT
-                reason = err.read_text().strip() if err.is_file() else _exit_reason(exitcode, output, self.max_memory_mb)
+                reason = (err.read_text().strip() if err.is_file()
+                          else _exit_reason(exitcode, output, self.max_memory_mb))
                 self.jobs.set(job_id, "failed", reason, only_from=("planning",))
                 return
             out, old = d / "out", d / "out.old"

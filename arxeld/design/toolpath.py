@@ -72,7 +72,7 @@ class Pieces:
     out: np.ndarray  # (k + 1,) index of each piece's first move; out[-1] moves in all
     lowest: np.ndarray  # (k + 1,) the lowest position of the moves from piece p on (inf after the last)
     joined: np.ndarray  # (k,) bool: the piece goes on from the one before, its column's, with no travel
-    turned: int = 0  # slabs printed backwards (``turns``)
+    turned: int = 0  # slabs printed in another order than the solver's (``turns``)
 
     @classmethod
     def of(cls, grid, profile) -> "Pieces":

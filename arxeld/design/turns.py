@@ -52,11 +52,11 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
     """The print order of the pieces, each slab in the order chosen for it, and how many
     slabs left the solver's order.
 
-    ``slab``: per piece in print order (sorted by it), the slab that holds the piece. ``key(t)`` for t
-    below ``tours``: each piece's rank in another tour (made when asked, as a whole-path
-    array each). ``segments(p0, p1)`` gives the printed segments of pieces p0 .. p1 - 1 in
-    order (starts, ends, piece of each); ``pitch_mm``: the slabs' height, which says how
-    many slabs below may hold what supports an entry."""
+    ``slab``: per piece in print order (sorted by it), the slab that holds the piece.
+    ``key(t)`` for t below ``tours``: each piece's rank in another tour (made when asked,
+    as a whole-path array each). ``segments(p0, p1)`` gives the printed segments of pieces
+    p0 .. p1 - 1 in order (starts, ends, piece of each); ``pitch_mm``: the slabs' height,
+    which says how many slabs below may hold what supports an entry."""
     k = len(slab)
     if k < 2:
         return np.arange(k), 0
@@ -64,16 +64,17 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
     lo, hi = bounds[:-1], bounds[1:]
     entry, exit_ = _ends(segments, k)
     slab_of = np.repeat(np.arange(len(lo)), hi - lo)
-    keys = [lambda: None] + [lambda t=t: key(t) for t in range(tours)] + [lambda: _round(entry, slab_of, lo)]
+    others = [lambda t=t: key(t) for t in range(tours)] + [lambda: _round(entry, slab_of, lo)]
 
     def option(o: int) -> np.ndarray:
-        """Option ``o`` as a permutation of every slab's pieces: the solver's order (0), one
-        of the other tours or round the slab's centre, forwards (o even) or backwards."""
-        perm = np.arange(k) if o < 2 else np.lexsort((keys[o // 2](), slab))
+        """Option ``o`` as a permutation of every slab's pieces: the solver's order (o < 2)
+        or another tour (o // 2 - 1), forwards (o even) or backwards."""
+        perm = np.arange(k) if o < 2 else np.lexsort((others[o // 2 - 1](), slab))
         return _backwards(perm, lo, hi, slab_of) if o % 2 else perm
 
-    n_opt = 2 * len(keys)
-    inner, first, last = np.empty((n_opt, len(lo))), np.empty((n_opt, len(lo)), np.int64), np.empty((n_opt, len(lo)), np.int64)
+    n_opt = 2 * (len(others) + 1)
+    inner = np.empty((n_opt, len(lo)))
+    first, last = np.empty((n_opt, len(lo)), np.int64), np.empty((n_opt, len(lo)), np.int64)
     for o in range(n_opt):  # one permutation held at a time
         perm = option(o)
         inner[o], first[o], last[o] = _inner(perm, lo, entry, exit_), perm[lo], perm[hi - 1]
@@ -141,7 +142,8 @@ def _walk(inner, first, last, entry, exit_, struck) -> np.ndarray:
     n = inner.shape[1]
     chosen = np.zeros(n, np.int64)
     for s in range(n):
-        cost = inner[:, s] + (np.linalg.norm(entry[first[:, s]] - exit_[last[chosen[s - 1], s - 1]], axis=1) if s else 0)
+        here = exit_[last[chosen[s - 1], s - 1]] if s else None  # where the slab before ended
+        cost = inner[:, s] + (np.linalg.norm(entry[first[:, s]] - here, axis=1) if s else 0.0)
         cost[struck[:, s]] = np.inf
         cost[0] -= GAIN_MM
         chosen[s] = int(np.argmin(cost))
@@ -163,8 +165,9 @@ def _prints(a: int, b: int, when: np.ndarray, slab, segments, nozzle, below: int
     starts, ends = np.concatenate([s_a, stay]), np.concatenate([s_b, stay])  # strokes, descents, rises
     m_piece = np.concatenate([s_piece, piece[descents], piece[rises]])
     p_time = when[p_piece - a]  # a piece's moves meet only what is older: never its own points
-    hit, _, _ = move_hits(nozzle, starts, ends, when[m_piece - a], Samples(printed.points, p_piece, printed.points,
-                          printed.points), p_time)
+    # (move_hits reads a printed sample's point and time only)
+    hit, _, _ = move_hits(nozzle, starts, ends, when[m_piece - a],
+                          Samples(printed.points, p_piece, printed.points, printed.points), p_time)
     if len(hit):
         return False
     # Support of entries off the bed: by what the slabs below printed (a leaf's piece below
