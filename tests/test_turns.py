@@ -102,6 +102,14 @@ def test_a_first_piece_carried_by_its_slab_needs_its_carrier_first():
     assert prints(below, [1, 0]) is True
 
 
+def test_a_path_of_one_piece_or_none_is_left_as_it_is():
+    """Nothing to turn (a mutmut survivor: an empty or one-piece path never reached it)."""
+    assert decide([(0, post(0, 0, 2))]) == ([0], 0)
+    slab, segments = fixture([(0, post(0, 0, 2))])
+    by, turned = turns.order(slab[:0], lambda t: None, 0, segments, NOZZLE, 2.0)
+    assert by.tolist() == [] and turned == 0
+
+
 def test_a_slab_turns_to_start_where_the_one_below_ended():
     """Two posts 10 mm apart in two slabs: the upper slab prints backwards, from the post the
     lower one ended at."""
