@@ -1,6 +1,7 @@
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -42,3 +43,49 @@ def write_job(tmp_path):
         return p
 
     return _write
+
+
+def post(x: float, z0: float, z1: float) -> list[tuple[float, float, float]]:
+    """A vertical polyline at (x, 0) from z0 to z1: a post, or a piece of one."""
+    return [(x, 0.0, z0), (x, 0.0, z1)]
+
+
+def segments_of(polylines: list) -> Callable:
+    """``segments(p0, p1)`` over pieces given as polylines, as ``toolpath.Pieces.segments``
+    answers it: the printed segments of pieces p0 .. p1 - 1 (starts, ends, piece of each)."""
+    import numpy as np
+
+    a = [np.array(p[:-1], float) for p in polylines]
+    b = [np.array(p[1:], float) for p in polylines]
+    owner = np.concatenate([np.full(len(x), i) for i, x in enumerate(a)])
+    a, b = np.concatenate(a), np.concatenate(b)
+
+    def segments(p0, p1):
+        sel = (owner >= p0) & (owner < p1)
+        return a[sel], b[sel], owner[sel]
+
+    return segments
+
+
+def plan_with_and_without(tmp_path_factory, job: dict, names: tuple[str, str], module, attr: str, stand_in) -> dict:
+    """Plan ``job`` twice: as it is (``names[0]``) and with ``module.attr`` replaced by
+    ``stand_in`` (``names[1]``); {name: (report, print.gcode's text)}."""
+    import yaml
+
+    from arxeld.job import load_job
+    from arxeld.pipeline import run
+    from arxeld.pluginmanager import make_plugin_manager
+
+    plans = {}
+    for name in names:
+        folder = tmp_path_factory.mktemp("".join(c if c.isalnum() else "-" for c in name))
+        (folder / "job.yaml").write_text(yaml.safe_dump(job))
+        patch = pytest.MonkeyPatch()
+        if name != names[0]:
+            patch.setattr(module, attr, stand_in)
+        try:
+            report = run(load_job(folder / "job.yaml"), make_plugin_manager(entry_points=False), folder)
+        finally:
+            patch.undo()
+        plans[name] = (report, (folder / "print.gcode").read_text())
+    return plans

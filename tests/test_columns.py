@@ -6,17 +6,13 @@ import re
 import numpy as np
 import pytest
 import trimesh
-import yaml
 
 import bruteforce as bf
 from arxeld.design import columns, toolpath
 from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
-from arxeld.job import load_job
-from arxeld.pipeline import run
-from arxeld.pluginmanager import make_plugin_manager
 from arxeld.profile import load_profile
 
-from conftest import MESHES
+from conftest import MESHES, plan_with_and_without, post, segments_of
 
 NEEDLE = load_profile("needle")
 
@@ -29,22 +25,10 @@ def decide(pieces: list[tuple]) -> list[bool]:
     pieces = [p[:2] for p in pieces]
     leaf = np.array([lf for lf, _ in pieces])
     local = np.array([int((leaf[:i] == lf).sum()) for i, lf in enumerate(leaf)])
-    a = [np.array(p[:-1], float) for _, p in pieces]
-    b = [np.array(p[1:], float) for _, p in pieces]
-    owner = np.concatenate([np.full(len(x), i) for i, x in enumerate(a)])
-    a, b = np.concatenate(a), np.concatenate(b)
-
-    def segments(p0, p1):
-        sel = (owner >= p0) & (owner < p1)
-        return a[sel], b[sel], owner[sel]
-
+    segments = segments_of([p for _, p in pieces])
     nozzle = Nozzle.from_profile(NEEDLE, margin=PLAN_MARGIN_MM)
     by, joined = columns.order(leaf, local, floor, segments, nozzle)
     return [bool(joined[leaf[by] == lf].any()) for lf in range(int(leaf.max()) + 1)]
-
-
-def post(x: float, z0: float, z1: float) -> list[tuple[float, float, float]]:
-    return [(x, 0.0, z0), (x, 0.0, z1)]
 
 
 def test_a_post_alone_is_one_column_whatever_its_pieces():
@@ -159,19 +143,8 @@ def metacarpal_needle(tmp_path_factory):
            "resolution": 4, "profile": "needle", "output": {"grid_json": False, "obj": False, "preview": False},
            "regions": [{"name": "fine", "level": 1, "density": 0.8,
                         "sphere": {"center": centre.tolist(), "radius": float(np.max(mesh.extents)) / 4}}]}
-    plans = {}
-    for name in ("columns", "slab order"):
-        folder = tmp_path_factory.mktemp(name.replace(" ", "-"))
-        (folder / "job.yaml").write_text(yaml.safe_dump(job))
-        patch = pytest.MonkeyPatch()
-        if name == "slab order":
-            patch.setattr(toolpath.columns, "order", lambda leaf, *_: (np.arange(len(leaf)), np.zeros(len(leaf), bool)))
-        try:
-            report = run(load_job(folder / "job.yaml"), make_plugin_manager(entry_points=False), folder)
-        finally:
-            patch.undo()
-        plans[name] = (report, (folder / "print.gcode").read_text())
-    return plans
+    return plan_with_and_without(tmp_path_factory, job, ("columns", "slab order"), toolpath.columns, "order",
+                                 lambda leaf, *_: (np.arange(len(leaf)), np.zeros(len(leaf), bool)))
 
 
 def test_columns_cut_the_travel_and_print_clean(metacarpal_needle):

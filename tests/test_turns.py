@@ -3,17 +3,13 @@
 
 import numpy as np
 import pytest
-import yaml
 
 import bruteforce as bf
 from arxeld.design import toolpath, turns
 from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
-from arxeld.job import load_job
-from arxeld.pipeline import run
-from arxeld.pluginmanager import make_plugin_manager
 from arxeld.profile import load_profile
 
-from conftest import MESHES
+from conftest import MESHES, plan_with_and_without, post, segments_of
 
 STOCK = load_profile("anycubic-kossel")
 NOZZLE = Nozzle.from_profile(STOCK, margin=PLAN_MARGIN_MM)
@@ -21,17 +17,7 @@ NOZZLE = Nozzle.from_profile(STOCK, margin=PLAN_MARGIN_MM)
 
 def fixture(pieces: list[tuple]):
     """(slab, segments) for pieces given in slab order as (slab, polyline)."""
-    slab = np.array([s for s, _ in pieces])
-    a = [np.array(p[:-1], float) for _, p in pieces]
-    b = [np.array(p[1:], float) for _, p in pieces]
-    owner = np.concatenate([np.full(len(x), i) for i, x in enumerate(a)])
-    a, b = np.concatenate(a), np.concatenate(b)
-
-    def segments(p0, p1):
-        sel = (owner >= p0) & (owner < p1)
-        return a[sel], b[sel], owner[sel]
-
-    return slab, segments
+    return np.array([s for s, _ in pieces]), segments_of([p for _, p in pieces])
 
 
 def prints(pieces: list[tuple], when: list[int]) -> bool:
@@ -46,10 +32,6 @@ def decide(pieces: list[tuple]) -> tuple[list[int], int]:
     slab, segments = fixture(pieces)
     by, turned = turns.order(slab, lambda t: None, 0, segments, NOZZLE, 2.0)
     return by.tolist(), turned
-
-
-def post(x: float, z0: float, z1: float) -> list[tuple[float, float, float]]:
-    return [(x, 0.0, z0), (x, 0.0, z1)]
 
 
 def test_a_low_stroke_printed_after_a_post_beside_it_strikes_it():
@@ -136,19 +118,8 @@ def ulna_stock(tmp_path_factory):
     turns and without."""
     job = {"mesh": str(MESHES / "ulna.stl"), "units": "m", "scale": 0.5005, "resolution": 8,
            "profile": "anycubic-kossel", "output": {"grid_json": False, "obj": False, "preview": False}}
-    plans = {}
-    for name in ("turns", "solver's order"):
-        folder = tmp_path_factory.mktemp(name.replace(" ", "-").replace("'", ""))
-        (folder / "job.yaml").write_text(yaml.safe_dump(job))
-        patch = pytest.MonkeyPatch()
-        if name != "turns":
-            patch.setattr(toolpath.turns, "order", lambda slab, *_: (np.arange(len(slab)), 0))
-        try:
-            report = run(load_job(folder / "job.yaml"), make_plugin_manager(entry_points=False), folder)
-        finally:
-            patch.undo()
-        plans[name] = (report, (folder / "print.gcode").read_text())
-    return plans
+    return plan_with_and_without(tmp_path_factory, job, ("turns", "solver's order"), toolpath.turns, "order",
+                                 lambda slab, *_: (np.arange(len(slab)), 0))
 
 
 def test_turns_cut_the_travel_and_print_clean(ulna_stock):

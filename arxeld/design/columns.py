@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry.nozzle import Nozzle, Samples, move_hits, sample_moves, strand_strokes
+from ..geometry.nozzle import Nozzle, Samples, move_hits, sample_moves, strand_moves, strand_strokes
 from .travel import Segments
 
 
@@ -82,19 +82,12 @@ def _between(a, b, piece, leaf, local, first, nozzle, struck) -> None:
     strike: every piece's strokes, the descent onto its entry and the rise off its exit
     against the upper pieces, each of the time of its leaf's first piece (so a piece meets
     what lies after that first piece), then kept where the piece comes before the upper
-    piece in slab order. A vertical move meets nothing its lowest position does not (the
-    cone and the head rise with the tip); a move that stays at the entry, or the exit, is
-    searched, exempting only the ball of ρ round it."""
+    piece in slab order (``nozzle.strand_moves``)."""
     upper = local[piece] > 0
     smp = sample_moves(a[upper], b[upper])
     u = piece[upper][smp.move]  # the upper piece of each printed sample
     printed = Samples(smp.points, u, smp.points, smp.points)  # move_hits reads a point and its time only
-    first_seg, last_seg = strand_strokes(a, b, piece)  # each piece's strokes, as the audit cuts them
-    onto = np.unique(piece, return_index=True)[1]  # each piece's first segment
-    off = np.flatnonzero(np.concatenate([piece[1:] != piece[:-1], [True]]))  # and its last
-    starts = np.concatenate([a[first_seg], a[onto], b[off]])  # strokes, descents, rises
-    ends = np.concatenate([b[last_seg], a[onto], b[off]])
-    y_all = np.concatenate([piece[first_seg], piece[onto], piece[off]])
+    starts, ends, y_all, _ = strand_moves(a, b, piece)  # strokes, descents, rises
     hit, _, q = move_hits(nozzle, starts, ends, y_all.astype(np.float64), printed, first[leaf[u]] + 0.5,
                           groups=(leaf[y_all], leaf[u]))
     y, x = y_all[hit], u[q]

@@ -16,11 +16,7 @@ planner's margin and the strand (as the solver checks strokes):
 
 * no nozzle position of a piece meets a piece of the slab printed before it: neither along
   its strokes, cut as the audit cuts them, nor on the descent onto its entry, nor on the
-  rise off its exit. A vertical move meets nothing its lowest position does not (the cone
-  and the head rise with the tip), and exempts the balls of ρ round its two ends: a move
-  that stays at the entry, or at the exit, exempts only that one ball, so it meets all
-  that the descent, or the rise of any height, may meet (a rise is not as clear as the
-  stroke it leaves: the stroke also exempts what lies within ρ of its start); and
+  rise off its exit (``nozzle.strand_moves``, as ``columns`` checks them too); and
 * every piece's entry that is not on the bed lies within ρ of material printed before it
   (in the few slabs below that may reach it, or earlier in the slab), as the audit's
   support rule has it (a leaf's upper piece starts where its piece below ended).
@@ -40,7 +36,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..geometry.nozzle import EPS_Z, Nozzle, Samples, move_hits, sample_moves, strand_strokes, supported_starts
+from ..geometry.nozzle import (EPS_Z, Nozzle, Samples, move_hits, sample_moves, strand_ends, strand_moves,
+                               supported_starts)
 from .travel import Segments
 
 GAIN_MM = 1.0  # a slab leaves the solver's order only where that saves more travel than this
@@ -107,8 +104,7 @@ def _ends(segments: Segments, k: int) -> tuple[np.ndarray, np.ndarray]:
     entry, exit_ = np.empty((k, 3)), np.empty((k, 3))
     for p0 in range(0, k, PIECES_PER_BATCH):
         a, b, piece = segments(p0, min(p0 + PIECES_PER_BATCH, k))
-        first = np.concatenate([[True], piece[1:] != piece[:-1]])
-        last = np.concatenate([piece[1:] != piece[:-1], [True]])
+        first, last = strand_ends(piece)
         entry[piece[first]], exit_[piece[last]] = a[first], b[last]
     return entry, exit_
 
@@ -154,16 +150,10 @@ def _prints(a: int, b: int, when: np.ndarray, slab, segments, nozzle, below: int
     """Whether the pieces a .. b - 1 (one slab) may print at the times ``when`` (per piece,
     from 0): the module's two rules."""
     sa, sb, piece = segments(a, b)
-    first_seg, last_seg = strand_strokes(sa, sb, piece)
-    s_a, s_b, s_piece = sa[first_seg], sb[last_seg], piece[first_seg]
-    printed = sample_moves(s_a, s_b)
-    p_piece = s_piece[printed.move]
-    onto = np.unique(piece, return_index=True)[1]  # each piece's first segment: its entry
-    off = np.flatnonzero(np.concatenate([piece[1:] != piece[:-1], [True]]))  # each piece's last: its exit
-    descents, rises = onto, off  # moves that stay at the entry, at the exit (see the module's docstring)
-    stay = np.concatenate([sa[descents], sb[rises]])
-    starts, ends = np.concatenate([s_a, stay]), np.concatenate([s_b, stay])  # strokes, descents, rises
-    m_piece = np.concatenate([s_piece, piece[descents], piece[rises]])
+    starts, ends, m_piece, strokes = strand_moves(sa, sb, piece)  # strokes, descents, rises
+    printed = sample_moves(starts[:strokes], ends[:strokes])
+    p_piece = m_piece[printed.move]
+    onto = strand_ends(piece)[0]  # each piece's first segment: its entry
     p_time = when[p_piece - a]  # a piece's moves meet only what is older: never its own points
     # (move_hits reads a printed sample's point and time only)
     hit, _, _ = move_hits(nozzle, starts, ends, when[m_piece - a],

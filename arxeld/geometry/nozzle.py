@@ -153,6 +153,33 @@ def merge_collinear(points: np.ndarray, extruding: np.ndarray | None = None) -> 
     return np.concatenate([[0], np.flatnonzero(~same) + 1, [len(points) - 1]])
 
 
+def strand_ends(strand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The first and the last segment of each strand (each run of one id in ``strand``)."""
+    cut = strand[1:] != strand[:-1]
+    return np.flatnonzero(np.concatenate([[True], cut])), np.flatnonzero(np.concatenate([cut, [True]]))
+
+
+def strand_moves(starts: np.ndarray, ends: np.ndarray,
+                 strand: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The nozzle's moves along strands that each print after a travel, as a check of them
+    against material printed before must search them: (starts, ends, strand of each, how
+    many of them, first, are strokes).
+
+    First the strokes as the audit cuts them (``strand_strokes``), then a move that stays at
+    each strand's entry (the descent onto it) and one that stays at its exit (the rise off
+    it). A vertical move meets nothing its lowest position does not (the cone and the head
+    rise with the tip), and exempts the balls of ρ round its two ends; a move that stays put
+    exempts only its own ball, so it meets all that the descent, or a rise of any height,
+    may meet (a rise is not as clear as the stroke it leaves: the stroke also exempts what
+    lies within ρ of its start)."""
+    first_seg, last_seg = strand_strokes(starts, ends, strand)
+    entry, exit_ = strand_ends(strand)
+    stays = (entry, exit_)  # the descents onto the entries, the rises off the exits
+    stay = np.concatenate([starts[stays[0]], ends[stays[1]]])
+    return (np.concatenate([starts[first_seg], stay]), np.concatenate([ends[last_seg], stay]),
+            np.concatenate([strand[first_seg], strand[stays[0]], strand[stays[1]]]), len(first_seg))
+
+
 def strand_strokes(starts: np.ndarray, ends: np.ndarray, strand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The strokes the audit reads from printed segments: (first, last) segment of each.
 
