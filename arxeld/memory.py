@@ -37,6 +37,24 @@ DEFAULT_SHARE = 0.6  # of the machine's memory, when no cap is given
 RESERVE_MB = 2
 
 
+def _blas_ready() -> None:
+    """Let the BLAS take its work buffers now, before any cap.
+
+    OpenBLAS takes them at its first call (one per thread, more once a product is large
+    enough to run on several) and, when that allocation fails, prints "Memory allocation
+    still failed after 10 retries, giving up" and ends the process with code 1: no
+    MemoryError, no one line. A plan's first product under a small cap did that (the daemon's
+    capped-plan test, now and then). Taken here, the buffers count in the address space the
+    limit starts from. A 120 × 120 product takes enough (after 100 × 100 a later, larger one
+    still failed), and its 115 kB arrays stay below glibc's mmap threshold: freed, a larger
+    array raises that threshold and so changes where the plan's arrays go (after a 256 × 256
+    one, a box that needs more than a 5 MB cap planned within it)."""
+    import numpy as np
+
+    a = np.ones((120, 120))
+    a @ a
+
+
 def machine_mb() -> int:
     """The machine's physical memory in MB."""
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2 ** 20
@@ -69,6 +87,7 @@ def capped(mb: int, file: str | None, key: str) -> Iterator[None]:
     if resource is None or not hasattr(resource, "RLIMIT_AS"):
         yield
         return
+    _blas_ready()
     old = resource.getrlimit(resource.RLIMIT_AS)
     limit = _status_bytes("VmSize") + max(mb * 2 ** 20 - _status_bytes("VmRSS"), 0) + RESERVE_MB * 2 ** 20
     if old[1] != resource.RLIM_INFINITY:

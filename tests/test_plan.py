@@ -2,6 +2,8 @@
 
 import json
 import os
+import subprocess
+import sys
 
 import jsonschema
 import numpy as np
@@ -314,3 +316,23 @@ def test_the_relation_tables_are_kept_on_disk_and_a_new_process_plans_the_same_w
         kept[0].write_text(foreign)
         again, same = plan("again")
         assert again > 0 and same == gcode, foreign
+
+
+def test_a_first_matrix_product_under_a_small_cap_stops_with_the_one_line_error():
+    """OpenBLAS takes its work buffers at its first call and ends the process (exit 1, its own
+    message) when that fails: a plan whose first product came under a 5 MB cap did so. The
+    cap lets the BLAS take them first, so the allocation past the cap is an array's, which
+    stops with the cap's error."""
+    code = ("import numpy as np\n"
+            "from arxeld.errors import ArxelError\n"
+            "from arxeld.memory import capped\n"
+            "try:\n"
+            "    with capped(5, None, 'max_memory_mb'):\n"
+            "        for n in (300, 800, 4000):\n"
+            "            a = np.ones((n, n))\n"
+            "            a @ a\n"
+            "except ArxelError as exc:\n"
+            "    print(exc.problem)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "more memory than the 5 MB" in r.stdout, (r.returncode, r.stdout, r.stderr)
+    assert "OpenBLAS" not in r.stderr
