@@ -9,6 +9,8 @@ ratios (issue 16's goals: at most 2 and 1.5). A stage's peak is the kernel's pea
 memory (VmHWM) while it runs, started again from the resident memory as each step begins
 (``/proc/self/clear_refs``, Linux), so that the stage holding the plan's peak is the one shown
 highest; "load" is the interpreter, the imports and the job before the first stage.
+With G-code, each size also prints its path: travel, printed length, slabs turned (``turns``)
+and the estimated print time.
 Usage: python benchmarks/plan_scale.py [--sizes 1e4 1e5 1e6] [--no-gcode | --ratio] [--cpu N]
 """
 
@@ -62,7 +64,8 @@ peak[step[0]] = round(hwm_mb(), 1)
 print(json.dumps({"leaves": report["arxels"]["leaves"], "total_s": total,
                   "seconds": {k: v["seconds"] for k, v in report["stages"].items() if "seconds" in v},
                   "peak_rss_mb_by_stage": peak, "peak_rss_mb": max(peak.values()),
-                  "fidelity": report["solve"]["fidelity"], "audit": report.get("audit")}))
+                  "fidelity": report["solve"]["fidelity"], "audit": report.get("audit"),
+                  "path": report.get("path"), "estimate": report.get("estimate")}))
 """
 
 
@@ -104,6 +107,9 @@ def main() -> None:
                                                      f"{r['audit']['outside']}" if r["audit"] else ""), flush=True)
             print("    seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in r["seconds"].items()))
             print("    peak MB during: " + ", ".join(f"{k} {v:.0f}" for k, v in r["peak_rss_mb_by_stage"].items()))
+            if path := r["path"]:
+                print(f"    path: {path['travel_mm'] / 1000:,.0f} m of travel for {path['printed_mm'] / 1000:,.0f} m "
+                      f"printed, {path.get('turned_slabs', 0)} slabs turned; estimate {r['estimate']['print_s']:,.0f} s")
             if args.ratio:
                 bare = run(scale, work, gcode=False, cpu=args.cpu)
                 print("    without G-code, peak MB during: " + ", ".join(
