@@ -155,39 +155,47 @@ def travel_per_printed_mm(gcode: Path, profile, pitch_mm: float | None = None) -
     figures = {"whole": round(float(length[~ext].sum()) / printed, 3),
                "print": round(float(length[span][~ext[span]].sum()) / printed, 3)}
     if pitch_mm:
-        figures["bound"] = round(slab_bound(rp, pitch_mm, profile.nozzle.clearance_mm) / printed, 3)
+        text = gcode.read_bytes().split(b"\n")
+        piece_lines = np.array([i + 1 for i, line in enumerate(text) if line.startswith(b"; arxel ")], np.int64)
+        figures["bound"] = round(slab_bound(rp, pitch_mm, profile.nozzle.clearance_mm, piece_lines) / printed, 3)
     return figures
 
 
-def slab_bound(rp, pitch_mm: float, clearance_mm: float) -> float:
+def slab_bound(rp, pitch_mm: float, clearance_mm: float, piece_lines: np.ndarray) -> float:
     """The least travel (mm) between the pieces of a replayed print that any order printing
     them slab by slab needs, each travel lifting ``clearance_mm`` off its exit and coming down
-    that much onto its entry.
+    that much onto its entry, but for none where a piece starts at the exit before it and
+    the strand goes on (``arxeld.design.turns.goes_on``).
 
-    A piece is a run of printing moves; its slab is the one that holds its top (pieces never
-    cross a slab boundary). Slab by slab, every piece of a slab but one is entered from the
-    exit of another piece of the same slab, at least as far as the nearest such exit; the
-    one left out is the slab's farthest, and each travel also climbs and descends the
-    clearance. A lower bound for every such order (the order the solver's relation tables
-    take, and the turned slabs of ``arxeld.design.turns``), not for one that prints a leaf's
-    pieces as one strand: the needle profile's columns are not slab by slab, so the bound is
-    given only where no piece went on from the one before."""
+    A piece is a run of printing moves, cut where a ``; arxel`` comment opens a piece that
+    goes on from the one before (``piece_lines``: the lines those comments are on); its
+    slab is the one that holds its top (pieces never cross a slab boundary). Slab by slab,
+    every piece of a slab but one is entered from the exit of another piece of the same
+    slab, at a cost at least the distance from the nearest such exit and the two lifts,
+    unless that distance is nil; the one left out is the slab's dearest. A lower bound for
+    every such order (the order the solver's relation tables take, and the turned slabs of
+    ``arxeld.design.turns``), not for one that prints a leaf's pieces as one strand: the
+    needle profile's columns are not slab by slab, so the bound is given only where no leaf
+    printed as a column."""
     ext = rp.extruding.astype(np.int8)
-    starts = np.flatnonzero(np.diff(np.concatenate([[0], ext])) == 1)
-    ends = np.flatnonzero(np.diff(np.concatenate([ext, [0]])) == -1)
+    opens = np.isin(rp.line, piece_lines + 1) & rp.extruding  # the first stroke of a piece, after its comment
+    starts = np.flatnonzero((np.diff(np.concatenate([[0], ext])) == 1) | opens)
+    run_ends = np.flatnonzero(np.diff(np.concatenate([ext, [0]])) == -1)  # each run's last printed move
+    ends = np.minimum(run_ends[np.searchsorted(run_ends, starts)], np.append(starts[1:], len(ext)) - 1)
     if len(starts) < 2:
         return 0.0
     entry, exit_ = rp.points[starts], rp.points[ends + 1]
     top = np.maximum.reduceat(np.where(rp.extruding, rp.points[1:, 2], -np.inf), starts)  # each piece's highest
     slab = np.ceil(top / pitch_mm - 1e-3).astype(np.int64) - 1
-    total = clearance_mm * 2 * (len(starts) - 1)
+    total = 0.0
     for s in np.unique(slab):
         mine = np.flatnonzero(slab == s)
         if len(mine) < 2:
             continue
         d, j = cKDTree(exit_[mine]).query(entry[mine], k=2)
         nearest = np.where(j[:, 0] == np.arange(len(mine)), d[:, 1], d[:, 0])  # another piece's exit
-        total += float(nearest.sum() - nearest.max())
+        cost = np.where(nearest < 1e-3, 0.0, nearest + 2 * clearance_mm)
+        total += float(cost.sum() - cost.max())
     return total
 
 

@@ -58,6 +58,7 @@ def arxel_toolpath(job, grid, out_dir, cancel):
     grid.info["estimate"] = {"print_s": round(totals.print_s, 1), "filament_mm": round(totals.extruded_mm, 3),
                              "mass_g": round(mass_g(profile, totals.extruded_mm), 3)}
     grid.info["path"] = {"printed_mm": round(totals.printed_mm, 3), "travel_mm": round(totals.travel_mm, 3),
-                         "retracts": totals.retracts, "gcode_lines": lines, "columns": path.column_count,
-                         "travels": path.travel_count, "turned_slabs": path.turned}
+                         "retracts": totals.retracts, "gcode_lines": lines, "columns": path.columns,
+                         "travels": path.travel_count, "turned_slabs": path.turned,
+                         "joins": path.joins}
     return grid

@@ -6,6 +6,7 @@ import pytest
 
 import bruteforce as bf
 from arxeld.design import toolpath, turns
+from arxeld.gcode.replay import Parser
 from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
 from arxeld.profile import load_profile
 
@@ -30,7 +31,7 @@ def prints(pieces: list[tuple], when: list[int]) -> bool:
 def decide(pieces: list[tuple]) -> tuple[list[int], int]:
     """``turns.order`` with no other tour: the solver's order of each slab or its reverse."""
     slab, segments = fixture(pieces)
-    by, turned = turns.order(slab, lambda t: None, 0, segments, NOZZLE, 2.0)
+    by, turned = turns.order(slab, lambda t: None, 0, segments, NOZZLE, 2.0, 1.0)
     return by.tolist(), turned
 
 
@@ -88,7 +89,7 @@ def test_a_path_of_one_piece_or_none_is_left_as_it_is():
     """Nothing to turn (a mutmut survivor: an empty or one-piece path never reached it)."""
     assert decide([(0, post(0, 0, 2))]) == ([0], 0)
     slab, segments = fixture([(0, post(0, 0, 2))])
-    by, turned = turns.order(slab[:0], lambda t: None, 0, segments, NOZZLE, 2.0)
+    by, turned = turns.order(slab[:0], lambda t: None, 0, segments, NOZZLE, 2.0, 1.0)
     assert by.tolist() == [] and turned == 0
 
 
@@ -129,10 +130,45 @@ def test_turns_cut_the_travel_and_print_clean(ulna_stock):
     (turned, text), (kept, _) = ulna_stock["turns"], ulna_stock["solver's order"]
     assert turned["solve"] == kept["solve"]
     assert turned["path"]["turned_slabs"] > 3 and kept["path"]["turned_slabs"] == 0
-    assert turned["path"]["travels"] == kept["path"]["travels"]
+    pieces = [p["path"]["travels"] + p["path"]["joins"] for p in (turned, kept)]
+    assert pieces[0] == pieces[1]
+    assert turned["path"]["joins"] > kept["path"]["joins"], "turns chose no slab that goes on from the one below"
     assert abs(turned["path"]["printed_mm"] - kept["path"]["printed_mm"]) < 1e-6 * kept["path"]["printed_mm"]
     assert turned["path"]["travel_mm"] < 0.85 * kept["path"]["travel_mm"]
     clean = {"collisions": 0, "floating": 0, "outside": 0, "below_floor": 0, "first": []}
     assert turned["audit"] | {"first": []} == clean
     rep = bf.check_gcode(text, STOCK)
     assert rep.moves > 800 and not rep.collisions and not rep.unsupported, bf.describe(rep)
+
+
+def test_no_travel_lifts_off_a_point_only_to_come_down_onto_it(ulna_stock):
+    """Where a piece starts at the exit before it, the strand goes on (``turns.goes_on``):
+    in either plan, no run of travel moves between two printed moves starts and ends at the
+    same point, and the ulna has such pieces (``path.joins``)."""
+    for report, text in ulna_stock.values():
+        rp = Parser.for_profile(STOCK).parse(text.encode())
+        ext = rp.extruding.astype(np.int8)
+        starts = np.flatnonzero(np.diff(np.concatenate([[0], ext])) == 1)
+        ends = np.flatnonzero(np.diff(np.concatenate([ext, [0]])) == -1)
+        gap = np.linalg.norm(rp.points[starts[1:]] - rp.points[ends[:-1] + 1], axis=1)
+        assert report["path"]["joins"] > 0
+        assert gap.min() > 1e-3, f"{(gap <= 1e-3).sum()} travels go nowhere"
+
+
+def test_a_slab_that_goes_on_from_the_one_below_saves_its_lift():
+    """Slab 1's solver order starts 0.5 mm from where slab 0 ended; backwards it starts there,
+    for 1 mm more of steps inside the slab. Straight steps alone favour the solver's order
+    (by more than ``GAIN_MM``); with a lift of 1 mm off each exit and onto each entry, but
+    none where the strand goes on, backwards saves 1.5 mm and wins."""
+    entry = np.array([[0, 0, 0], [5, 0, 0], [10.5, 0, 2], [10, 0, 2]], float)
+    exit_ = np.array([[0, 0, 2], [10, 0, 2], [10.5, 0, 4], [10, 0, 4]], float)
+    # option 0: the solver's order (slab 1: piece 2, then 3); option 1: backwards (3, then 2)
+    first, last = np.array([[0, 2], [1, 3]]), np.array([[1, 3], [0, 2]])
+
+    def walk(clearance: float) -> list[int]:
+        inner = np.array([[0.0, 0.0], [0.0, 11.0 + 2 * clearance]])  # slab 0 is one order's
+        inner[0, 1] = inner[1, 1] - 1.0
+        return turns._walk(inner, first, last, entry, exit_, np.zeros((2, 2), bool), clearance).tolist()
+
+    assert walk(0.0)[1] == 0
+    assert walk(1.0)[1] == 1

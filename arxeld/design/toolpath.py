@@ -54,7 +54,7 @@ class Toolpath:
 class Pieces:
     """The path in print order, one row per piece, not per move: a travel block before every
     piece (up from the last exit, over, straight down onto the entry; the first only over and
-    down; none before a piece of a column, ``joined``), then the piece's strokes, read from
+    down; none before a piece that goes on from the one before, ``joined``), then the piece's strokes, read from
     the leaves' placed strokes (``LeafStrokes``, kept on the grid) when a run of moves is
     asked for (``moves``). So the G-code can be made a run of moves at a time, and the stage
     holds the pieces, never the whole path's moves (about 60 bytes a piece against 50 a
@@ -71,8 +71,10 @@ class Pieces:
     long: np.ndarray  # (k,) bool: that travel is long enough to retract before it
     out: np.ndarray  # (k + 1,) index of each piece's first move; out[-1] moves in all
     lowest: np.ndarray  # (k + 1,) the lowest position of the moves from piece p on (inf after the last)
-    joined: np.ndarray  # (k,) bool: the piece goes on from the one before, its column's, with no travel
+    joined: np.ndarray  # (k,) bool: the piece goes on from the one before (its column's, or it starts there), no travel
+    columns: int = 0  # leaves printed as columns (their pieces one strand, ``columns``)
     turned: int = 0  # slabs printed in another order than the solver's (``turns``)
+    joins: int = 0  # pieces outside columns that go on from the piece before, with no travel
 
     @classmethod
     def of(cls, grid, profile) -> "Pieces":
@@ -120,16 +122,21 @@ class Pieces:
         # There a slab may print in another tour, or backwards (``turns``).
         if grid.resolution_mm <= profile.tallest_beside_tip_mm and (local_p > 0).any():
             by, path.joined = columns.order(pos_p, local_p, floor_p, path.segments, nozzle)
+            path.columns = len(np.unique(pos_p[by][path.joined]))
         else:
             ranks = tour_ranks(layout.origin, layout.width, layout.base_ijk)[0][:, st.rows]  # by place (pos)
             by, path.turned = turns.order(slab_p, lambda t: ranks[t][pos_p], len(ranks), path.segments, nozzle,
-                                          layout.slab * layout.unit_mm)
+                                          layout.slab * layout.unit_mm, clearance)
             del ranks
         for name in ("first_pt", "seg_n", "pos", "local"):
             setattr(path, name, getattr(path, name)[by])
         first_pt, seg_n = path.first_pt, path.seg_n
         del floor_p, slab_p
         entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
+        # Where a piece starts at the exit before it, the strand goes on: no travel, whose
+        # moves would only lift off that point and come down onto it (fewer moves meet less).
+        on = turns.goes_on(entry, exit_) & ~path.joined
+        path.joins, path.joined = int(on.sum()), path.joined | on
         # The highest and lowest stroke end of each piece, a batch of pieces at a time.
         top, low = np.empty(k), np.empty(k)
         for p0 in range(0, k, PIECES_PER_BATCH):
@@ -167,11 +174,6 @@ class Pieces:
         order = np.empty(len(self.strokes.rows), np.int64)
         order[self.strokes.rows[positions]] = np.argsort(np.argsort(first))
         return order
-
-    @property
-    def column_count(self) -> int:
-        """Leaves printed as columns (their pieces one strand, ``columns``)."""
-        return len(np.unique(self.pos[self.joined]))
 
     @property
     def travel_count(self) -> int:

@@ -23,7 +23,10 @@ planner's margin and the strand (as the solver checks strokes):
 
 The orders are chosen walking the slabs in print order: for each, the order that travels
 least from where the slab before ended, over its own steps (straight lines from each exit
-to the next entry), by more than ``GAIN_MM`` against the solver's. Only chosen orders are
+to the next entry, each with the lift off the exit and down onto the entry, but for a
+step of no length, where the strand goes on: ``goes_on``), by more than ``GAIN_MM``
+against the solver's. So a slab may start with the leaf the slab below ended on, whose
+piece goes on upward with no travel. Only chosen orders are
 checked; one that fails is struck off for its slab and the walk is made again. Each check
 is the audit's search (``nozzle.move_hits``, ``nozzle.supported_starts``) over the slab's
 pieces alone.
@@ -41,11 +44,12 @@ from ..geometry.nozzle import (EPS_Z, Nozzle, Samples, move_hits, sample_moves, 
 from .travel import Segments
 
 GAIN_MM = 1.0  # a slab leaves the solver's order only where that saves more travel than this
+JOIN_MM = 1e-6  # a piece that starts this near where the one before ended goes on from it
 PIECES_PER_BATCH = 16_384  # pieces whose segments are read at once for their ends
 
 
 def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segments: Segments, nozzle: Nozzle,
-          pitch_mm: float) -> tuple[np.ndarray, int]:
+          pitch_mm: float, clearance_mm: float) -> tuple[np.ndarray, int]:
     """The print order of the pieces, each slab in the order chosen for it, and how many
     slabs left the solver's order.
 
@@ -53,7 +57,8 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
     ``key(t)`` for t below ``tours``: each piece's rank in another tour (made when asked,
     as a whole-path array each). ``segments(p0, p1)`` gives the printed segments of pieces
     p0 .. p1 - 1 in order (starts, ends, piece of each); ``pitch_mm``: the slabs' height,
-    which says how many slabs below may hold what supports an entry."""
+    which says how many slabs below may hold what supports an entry; ``clearance_mm``: how
+    far each travel lifts off its exit and comes down onto its entry."""
     k = len(slab)
     if k < 2:
         return np.arange(k), 0
@@ -74,12 +79,12 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
     first, last = np.empty((n_opt, len(lo)), np.int64), np.empty((n_opt, len(lo)), np.int64)
     for o in range(n_opt):  # one permutation held at a time
         perm = option(o)
-        inner[o], first[o], last[o] = _inner(perm, lo, entry, exit_), perm[lo], perm[hi - 1]
+        inner[o], first[o], last[o] = _inner(perm, lo, entry, exit_, clearance_mm), perm[lo], perm[hi - 1]
     below = math.ceil(nozzle.joint_radius / pitch_mm) + 1  # slabs whose material may support an entry
     struck = np.zeros((n_opt, len(lo)), bool)  # orders found not to print
     checked = np.zeros_like(struck)
     while True:
-        chosen = _walk(inner, first, last, entry, exit_, struck)
+        chosen = _walk(inner, first, last, entry, exit_, struck, clearance_mm)
         todo = np.flatnonzero((chosen > 0) & ~checked[chosen, np.arange(len(lo))])
         if len(todo) == 0:
             break
@@ -123,15 +128,31 @@ def _backwards(perm: np.ndarray, lo: np.ndarray, hi: np.ndarray, slab_of: np.nda
     return perm[lo[slab_of] + hi[slab_of] - 1 - np.arange(len(perm))]
 
 
-def _inner(perm: np.ndarray, lo: np.ndarray, entry: np.ndarray, exit_: np.ndarray) -> np.ndarray:
-    """Per slab, the straight steps from each exit to the next entry in the order ``perm``."""
+def goes_on(entry: np.ndarray, exit_: np.ndarray) -> np.ndarray:
+    """Whether each piece starts where the one before it ended (``entry[p]`` against
+    ``exit_[p - 1]``; piece 0 does not): there the strand goes on with no travel, which
+    would only lift off the point and come down onto it again."""
+    on = np.zeros(len(entry), bool)
+    on[1:] = np.linalg.norm(entry[1:] - exit_[:-1], axis=1) < JOIN_MM
+    return on
+
+
+def _travel(a: np.ndarray, b: np.ndarray, clearance_mm: float) -> np.ndarray:
+    """The travel from each of the points ``a`` to each of ``b``: the straight step, and
+    the lift off and down again, unless the strand goes on (``JOIN_MM``)."""
+    d = np.linalg.norm(b - a, axis=1)
+    return np.where(d < JOIN_MM, 0.0, d + 2 * clearance_mm)
+
+
+def _inner(perm: np.ndarray, lo: np.ndarray, entry: np.ndarray, exit_: np.ndarray, clearance_mm: float) -> np.ndarray:
+    """Per slab, the travels from each exit to the next entry in the order ``perm``."""
     step = np.zeros(len(perm))
-    step[1:] = np.linalg.norm(entry[perm[1:]] - exit_[perm[:-1]], axis=1)
+    step[1:] = _travel(exit_[perm[:-1]], entry[perm[1:]], clearance_mm)
     step[lo] = 0.0  # no step inside a slab leads to its first piece
     return np.add.reduceat(step, lo)
 
 
-def _walk(inner, first, last, entry, exit_, struck) -> np.ndarray:
+def _walk(inner, first, last, entry, exit_, struck, clearance_mm: float) -> np.ndarray:
     """Per slab, the option it prints in: slab by slab in print order, the one that travels
     least from where the slab before ended (the first slab: over its own steps), among
     those not struck off (the solver's, 0, unless another saves more than ``GAIN_MM``)."""
@@ -139,7 +160,7 @@ def _walk(inner, first, last, entry, exit_, struck) -> np.ndarray:
     chosen = np.zeros(n, np.int64)
     for s in range(n):
         here = exit_[last[chosen[s - 1], s - 1]] if s else None  # where the slab before ended
-        cost = inner[:, s] + (np.linalg.norm(entry[first[:, s]] - here, axis=1) if s else 0.0)
+        cost = inner[:, s] + (_travel(here[None], entry[first[:, s]], clearance_mm) if s else 0.0)
         cost[struck[:, s]] = np.inf
         cost[0] -= GAIN_MM
         chosen[s] = int(np.argmin(cost))
