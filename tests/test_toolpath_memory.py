@@ -53,13 +53,15 @@ def plan(request, parts, columns):
 def test_runs_of_moves_are_the_whole_paths_moves_cut(plan):
     """``Pieces.moves(a, b)`` is the whole path's moves a to b - 1, cut anywhere, even inside a
     travel or a piece, each starting where the move before it ends; with columns also where
-    a piece goes on from the one before with no travel."""
+    a piece goes on from the one before with no travel: a column's, or one that starts where
+    the piece before ended (both plans have those)."""
     grid, profile = plan
     path = Pieces.of(grid, profile)
     whole = build(grid, profile)
     assert len(whole.points) == len(path) > 1000
     joins = path.out[:-1][path.joined].tolist()
-    assert (len(joins) > 10) == (profile.name == "needle")
+    assert len(joins) >= 3
+    assert (path.columns > 0) == (profile.name == "needle")
     cuts = [(0, 1), (0, 7), (1, 2), (5, 777), (777, 778), (len(path) - 3, len(path)), (0, len(path))]
     for a, b in cuts + [(j + d, j + d + 50) for j in joins[:3] for d in (-1, 0, 1)]:
         run = path.moves(a, b)
