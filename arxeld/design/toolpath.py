@@ -6,7 +6,8 @@ templates the solver proved), piece by piece in print order (slab by slab, see
 after another wherever nothing between them in slab order comes near, ``columns``;
 elsewhere each slab in the order of the tours that travels least and prints, ``turns``), the
 object centred on the bed at the delta's origin with its lowest floor on the bed. Before
-each piece that does not go on from its leaf's last one the nozzle retracts (beyond the
+each piece that does not go on from the one before (its column's, or a piece that starts
+where the one before ended, ``turns.goes_on``) the nozzle retracts (beyond the
 profile's minimum travel), rises, moves over and comes straight down: only
 ``clearance_mm`` off the exit and onto the entry where the straight move between clears
 what is printed (``travel.heights``), else above everything printed so far. The solver
@@ -54,11 +55,11 @@ class Toolpath:
 class Pieces:
     """The path in print order, one row per piece, not per move: a travel block before every
     piece (up from the last exit, over, straight down onto the entry; the first only over and
-    down; none before a piece that goes on from the one before, ``joined``), then the piece's strokes, read from
-    the leaves' placed strokes (``LeafStrokes``, kept on the grid) when a run of moves is
-    asked for (``moves``). So the G-code can be made a run of moves at a time, and the stage
-    holds the pieces, never the whole path's moves (about 60 bytes a piece against 50 a
-    move, some eight moves a piece)."""
+    down; none before a piece that goes on from the one before, ``joined``), then the
+    piece's strokes, read from the leaves' placed strokes (``LeafStrokes``, kept on the
+    grid) when a run of moves is asked for (``moves``). So the G-code can be made a run of
+    moves at a time, and the stage holds the pieces, never the whole path's moves (about 60
+    bytes a piece against 50 a move, some eight moves a piece)."""
 
     strokes: LeafStrokes
     offset: np.ndarray  # (3,) grid frame to printer frame
