@@ -172,3 +172,51 @@ def test_a_slab_that_goes_on_from_the_one_below_saves_its_lift():
 
     assert walk(0.0)[1] == 0
     assert walk(1.0)[1] == 1
+
+
+def test_a_piece_out_of_place_moves_to_where_it_travels_least():
+    """Four pieces on the bed, the third printed between the second and the last although it
+    lies between the first and the second: moved there (``_relocate``), 2.4 mm and two lifts
+    less, the last piece kept last. The same with a post for the third, 1.5 mm beside the
+    second (a low stroke): printed before it, the post would have the stroke's tip under its
+    cone, so that order is struck and the solver's kept."""
+    low = [(21.5, -2.0, 0.0), (21.5, 2.0, 0.0)]
+    first, last = [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0)], [(40.0, 0.0, 0.0), (41.0, 0.0, 0.0)]
+    flat = [(20.0, 0.0, 0.0), (20.0, 0.5, 0.0)]
+    assert decide([(0, first), (0, low), (0, flat), (0, last)]) == ([0, 2, 1, 3], 1)
+    assert decide([(0, first), (0, low), (0, post(20, 0, 2)), (0, last)]) == ([0, 1, 2, 3], 0)
+
+
+def test_relocating_never_lengthens_and_ends_where_no_single_move_saves():
+    """``_relocate`` on random slabs of 3 to 8 pieces (some that go on from another), from a
+    start or none: a permutation that keeps the last piece last, never longer than the order
+    it was given, and where moving any one piece elsewhere saves nothing."""
+    rng = np.random.default_rng(7)
+
+    def total(order, start, entry, exit_):
+        way_in = 0.0 if start is None else turns._travel(start[None], entry[order[:1]], 1.0)[0]
+        return way_in + turns._travel(exit_[order[:-1]], entry[order[1:]], 1.0).sum()
+
+    moved = 0
+    for trial in range(150):
+        n = int(rng.integers(3, 9))
+        entry = rng.random((n, 3)) * 20
+        exit_ = entry + rng.normal(size=(n, 3))
+        if trial % 3 == 0:
+            entry[2] = exit_[0]
+        start = None if trial % 2 else rng.random(3) * 20
+        given = rng.permutation(n)
+        new = turns._relocate(given, start, entry, exit_, 1.0)
+        if new is None:
+            new = given
+        else:
+            moved += 1
+            assert total(new, start, entry, exit_) < total(given, start, entry, exit_) - turns.GAIN_MM
+        assert sorted(new.tolist()) == list(range(n)) and new[-1] == given[-1]
+        if new is not given:
+            best = total(new, start, entry, exit_)
+            for i in range(n - 1):
+                for k in range(n - 1):
+                    cand = np.insert(np.delete(new, i), k, new[i])
+                    assert total(cand, start, entry, exit_) > best - 1e-9, (trial, i, k)
+    assert moved > 50

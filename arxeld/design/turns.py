@@ -27,9 +27,12 @@ to the next entry, each with the lift off the exit and down onto the entry, but 
 step of no length, where the strand goes on: ``goes_on``), by more than ``GAIN_MM``
 against the solver's. So a slab may start with the leaf the slab below ended on, whose
 piece goes on upward with no travel. Only chosen orders are
-checked; one that fails is struck off for its slab and the walk is made again. Each check
-is the audit's search (``nozzle.move_hits``, ``nozzle.supported_starts``) over the slab's
-pieces alone.
+checked; one that fails is struck off for its slab and the walk is made again. Then each
+slab of at most ``POLISH_MAX`` pieces is polished: pieces move one at a time to where each
+saves most (``_relocate``), its last piece kept last so the slab after it still starts
+where the walk had it, and the polished order is taken where it saves more than
+``GAIN_MM`` and prints. Each check is the audit's search (``nozzle.move_hits``,
+``nozzle.supported_starts``) over the slab's pieces alone.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from ..geometry.nozzle import (EPS_Z, Nozzle, Samples, move_hits, sample_moves, 
 from .travel import Segments
 
 GAIN_MM = 1.0  # a slab leaves the solver's order only where that saves more travel than this
+POLISH_MAX = 256  # slabs of at most this many pieces are polished by moving pieces (``_relocate``)
 JOIN_MM = 1e-6  # a piece that starts this near where the one before ended goes on from it
 PIECES_PER_BATCH = 16_384  # pieces whose segments are read at once for their ends
 
@@ -101,7 +105,17 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
         perm = option(int(o))
         mine = np.repeat(chosen == o, hi - lo)
         by[mine] = perm[mine]
-    return by, int((chosen > 0).sum())
+    turned = chosen > 0
+    for s in np.flatnonzero((hi - lo >= 3) & (hi - lo <= POLISH_MAX)):
+        a, b = lo[s], hi[s]
+        start = exit_[by[a - 1]] if s else None
+        better = _relocate(by[a:b], start, entry, exit_, clearance_mm)
+        if better is not None:
+            when = np.empty(b - a)
+            when[better - a] = np.arange(b - a)
+            if _prints(a, b, when, slab, segments, nozzle, below):
+                by[a:b], turned[s] = better, True
+    return by, int(turned.sum())
 
 
 def _ends(segments: Segments, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -165,6 +179,41 @@ def _walk(inner, first, last, entry, exit_, struck, clearance_mm: float) -> np.n
         cost[0] -= GAIN_MM
         chosen[s] = int(np.argmin(cost))
     return chosen
+
+
+def _relocate(order_: np.ndarray, start: np.ndarray | None, entry: np.ndarray, exit_: np.ndarray,
+              clearance_mm: float) -> np.ndarray | None:
+    """``order_`` (one slab's pieces in print order) with pieces moved one at a time to
+    where each saves most travel (``_travel`` from ``start``, where the slab before ended,
+    and between the pieces), the last piece kept last so that the slab after it starts
+    where it did; None where that saves no more than ``GAIN_MM``. Each move is the best of
+    all (piece, place) pairs, found at once from the slab's matrix of travels."""
+    n = len(order_)
+    cost = _travel(exit_[order_].repeat(n, axis=0), np.tile(entry[order_], (n, 1)), clearance_mm).reshape(n, n)
+    head = np.zeros(n) if start is None else _travel(start[None], entry[order_], clearance_mm)
+    # Row 0 of ``step`` is the way in (the start to a piece), row u + 1 the way out of piece u.
+    step = np.vstack([head, cost])
+    o = np.arange(n)  # places in ``order_``
+    saved = 0.0
+    for _ in range(4 * n):
+        before = np.concatenate([[-1], o[:-1]]) + 1  # row of the way into each place
+        into = step[before, o]
+        # Taking the piece at place i out (never the last) joins its neighbours directly.
+        gain = into[:-1] + cost[o[:-1], o[1:]] - step[before[:-1], o[1:]]
+        # Putting piece x between places k - 1 and k (into the way into place k).
+        x = o[:-1]
+        put = step[before][:, x].T + cost[x][:, o] - into[None, :]  # (piece place i, place k)
+        i = np.arange(n - 1)
+        put[i, i] = put[i, i + 1] = np.inf  # its own place, or just after itself
+        delta = put - gain[:, None]
+        i_best, k_best = np.unravel_index(np.argmin(delta), delta.shape)
+        if delta[i_best, k_best] > -1e-9:
+            break
+        saved -= delta[i_best, k_best]
+        piece = o[i_best]
+        rest = np.delete(o, i_best)
+        o = np.insert(rest, k_best - (k_best > i_best), piece)
+    return order_[o] if saved > GAIN_MM else None
 
 
 def _prints(a: int, b: int, when: np.ndarray, slab, segments, nozzle, below: int) -> bool:
