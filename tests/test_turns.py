@@ -94,22 +94,33 @@ def test_a_path_of_one_piece_or_none_is_left_as_it_is():
 
 
 def test_a_slab_turns_to_start_where_the_one_below_ended():
-    """Two posts 10 mm apart in two slabs: the upper slab prints backwards, from the post the
-    lower one ended at."""
+    """Two posts 10 mm apart in two slabs: one slab prints backwards so that the upper one
+    starts on the post the lower one ended at (there the post goes on with no travel)."""
     pieces = [(0, post(0, 0, 2)), (0, post(10, 0, 2)), (1, post(0, 2, 4)), (1, post(10, 2, 4))]
-    assert decide(pieces) == ([0, 1, 3, 2], 1)
+    by, turned = decide(pieces)
+    assert turned == 1 and by[2] == by[1] + 2
 
 
-def test_a_slab_that_would_strike_backwards_takes_the_next_best_order():
+def test_the_path_chooses_each_slabs_end_for_the_slab_above():
     """The same, with a third leaf in the upper slab: a flat stroke that starts 1 mm from the
-    second post's top (carried by it) and runs away from it. Backwards, the stroke would
-    pass the upper post printed before it, 1 mm away, so that order is struck off; the
-    next that travels least, round the slab's centre, prints the stroke first and then the
-    post beside it, which meets nothing lower than its tip."""
+    second post's top (carried by it) and runs away from it. Walking slab by slab, the
+    lower slab keeps its order and the upper one prints backwards from the second post
+    (32.4 mm); over the whole path it is shorter (28.4 mm) to turn the lower slab, ending
+    at the first post, and print the upper slab in the solver's order from there."""
     flat = [(9.0, 0.0, 2.0), (9.0, -3.0, 2.0)]
     pieces = [(0, post(0, 0, 2)), (0, post(10, 0, 2)), (1, post(0, 2, 4)), (1, flat),
               (1, post(10, 2, 4))]
-    assert decide(pieces) == ([0, 1, 3, 4, 2], 1)
+    assert decide(pieces) == ([1, 0, 2, 3, 4], 1)
+
+
+def test_a_slab_that_would_strike_backwards_keeps_the_solvers_order():
+    """On the bed: a low stroke, a 2 mm post 1.5 mm beside it, and a long stroke that ends
+    4 mm from the post. Backwards saves 15 mm, but would print the post before the low
+    stroke, which then has the post inside its cone: that order is struck off, and the
+    slab keeps the solver's."""
+    low = [(1.5, -2.0, 0.0), (1.5, 2.0, 0.0)]
+    far = [(20.0, 0.0, 0.0), (1.0, -4.0, 0.0)]
+    assert decide([(0, low), (0, post(0, 0, 2)), (0, far)]) == ([0, 1, 2], 0)
 
 
 @pytest.fixture(scope="module")

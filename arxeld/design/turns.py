@@ -21,12 +21,13 @@ planner's margin and the strand (as the solver checks strokes):
   (in the few slabs below that may reach it, or earlier in the slab), as the audit's
   support rule has it (a leaf's upper piece starts where its piece below ended).
 
-The orders are chosen walking the slabs in print order: for each, the order that travels
-least from where the slab before ended, over its own steps (straight lines from each exit
-to the next entry, each with the lift off the exit and down onto the entry, but for a
-step of no length, where the strand goes on: ``goes_on``), by more than ``GAIN_MM``
-against the solver's. So a slab may start with the leaf the slab below ended on, whose
-piece goes on upward with no travel. Only chosen orders are
+The orders are chosen for the whole path at once: per slab, the order such that the path
+travels least, over each slab's own steps and the step from where the slab before ended
+(straight lines from each exit to the next entry, each with the lift off the exit and
+down onto the entry, but for a step of no length, where the strand goes on:
+``goes_on``), the solver's order counted ``GAIN_MM`` less in every slab. So a slab may
+start with the leaf the slab below ended on, whose piece goes on upward with no travel,
+and may end where the slab above is best started. Only chosen orders are
 checked; one that fails is struck off for its slab and the walk is made again. Then each
 slab of at most ``POLISH_MAX`` pieces is polished: pieces move one at a time to where each
 saves most (``_relocate``), its last piece kept last so the slab after it still starts
@@ -167,17 +168,26 @@ def _inner(perm: np.ndarray, lo: np.ndarray, entry: np.ndarray, exit_: np.ndarra
 
 
 def _walk(inner, first, last, entry, exit_, struck, clearance_mm: float) -> np.ndarray:
-    """Per slab, the option it prints in: slab by slab in print order, the one that travels
-    least from where the slab before ended (the first slab: over its own steps), among
-    those not struck off (the solver's, 0, unless another saves more than ``GAIN_MM``)."""
-    n = inner.shape[1]
-    chosen = np.zeros(n, np.int64)
-    for s in range(n):
-        here = exit_[last[chosen[s - 1], s - 1]] if s else None  # where the slab before ended
-        cost = inner[:, s] + (_travel(here[None], entry[first[:, s]], clearance_mm) if s else 0.0)
-        cost[struck[:, s]] = np.inf
-        cost[0] -= GAIN_MM
-        chosen[s] = int(np.argmin(cost))
+    """Per slab, the option it prints in: the options that travel least over the whole path
+    among those not struck off, each slab's own steps and the step from where the slab
+    before ended (a shortest path through the slabs' options, slab by slab in print order:
+    each slab's end is chosen for the slabs after it too), the solver's (0) counted
+    ``GAIN_MM`` less in every slab."""
+    n_opt, n = inner.shape
+    own = np.where(struck, np.inf, inner)
+    own[0] -= GAIN_MM
+    total = own[:, 0].copy()  # the least travel up to each option of the slab
+    came = np.zeros((n_opt, n), np.int64)  # the option of the slab before that it came from
+    for s in range(1, n):
+        step = _travel(np.repeat(exit_[last[:, s - 1]], n_opt, axis=0), np.tile(entry[first[:, s]], (n_opt, 1)),
+                       clearance_mm).reshape(n_opt, n_opt)  # [option before, option here]
+        through = total[:, None] + step
+        came[:, s] = np.argmin(through, axis=0)
+        total = through[came[:, s], np.arange(n_opt)] + own[:, s]
+    chosen = np.empty(n, np.int64)
+    chosen[-1] = int(np.argmin(total))
+    for s in range(n - 1, 0, -1):
+        chosen[s - 1] = came[chosen[s], s]
     return chosen
 
 
