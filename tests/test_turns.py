@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 import bruteforce as bf
-from arxeld.design import toolpath, turns
+from arxeld.design import joins, toolpath, turns
 from arxeld.gcode.replay import Parser
-from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle
+from arxeld.geometry.nozzle import PLAN_MARGIN_MM, Nozzle, same_direction
 from arxeld.profile import load_profile
 
-from conftest import MESHES, plan_with_and_without, post, segments_of
+from conftest import MESHES, ROOT, plan_with_and_without, post, segments_of
 
 STOCK = load_profile("anycubic-kossel")
 NOZZLE = Nozzle.from_profile(STOCK, margin=PLAN_MARGIN_MM)
@@ -152,18 +152,57 @@ def test_turns_cut_the_travel_and_print_clean(ulna_stock):
     assert rep.moves > 800 and not rep.collisions and not rep.unsupported, bf.describe(rep)
 
 
+def travels_to_where_they_left(text: str, profile) -> tuple[int, int]:
+    """(travels that come down where they left, of those how many between two printed moves
+    in one direction) in a G-code: a run of travel moves between two printed moves that
+    starts and ends at one point."""
+    rp = Parser.for_profile(profile).parse(text.encode())
+    ext = rp.extruding.astype(np.int8)
+    starts = np.flatnonzero(np.diff(np.concatenate([[0], ext])) == 1)
+    ends = np.flatnonzero(np.diff(np.concatenate([ext, [0]])) == -1)
+    nowhere = np.linalg.norm(rp.points[starts[1:]] - rp.points[ends[:-1] + 1], axis=1) < 1e-3
+    a, b = ends[:-1][nowhere], starts[1:][nowhere]  # the printed move before and after each
+    before, after = rp.points[a + 1] - rp.points[a], rp.points[b + 1] - rp.points[b]
+    return int(nowhere.sum()), int(same_direction(before, after).sum())
+
+
 def test_no_travel_lifts_off_a_point_only_to_come_down_onto_it(ulna_stock):
-    """Where a piece starts at the exit before it, the strand goes on (``turns.goes_on``):
-    in either plan, no run of travel moves between two printed moves starts and ends at the
-    same point, and the ulna has such pieces (``path.joins``)."""
+    """Where a piece starts at the exit before it, the strand goes on (``joins``): in either
+    plan, a travel that comes down where it left lies only between two strokes in one
+    direction (which the audit reads as one, and ``joins`` found to strike), and the ulna
+    has pieces that go on (``path.joins``)."""
     for report, text in ulna_stock.values():
-        rp = Parser.for_profile(STOCK).parse(text.encode())
-        ext = rp.extruding.astype(np.int8)
-        starts = np.flatnonzero(np.diff(np.concatenate([[0], ext])) == 1)
-        ends = np.flatnonzero(np.diff(np.concatenate([ext, [0]])) == -1)
-        gap = np.linalg.norm(rp.points[starts[1:]] - rp.points[ends[:-1] + 1], axis=1)
+        nowhere, straight = travels_to_where_they_left(text, STOCK)
         assert report["path"]["joins"] > 0
-        assert gap.min() > 1e-3, f"{(gap <= 1e-3).sum()} travels go nowhere"
+        assert nowhere == straight, f"{nowhere - straight} travels go nowhere"
+
+
+def test_a_knot_taller_than_the_joint_radius_keeps_its_travel(tmp_path):
+    """A knot of 1.3 mm, more than ρ (1.2 mm), on a 24 mm box at R = 8: each post's knot
+    rises straight to the slab boundary and the piece above rises straight on from it. As
+    one strand the audit reads one stroke there, which no longer exempts the ball of ρ round
+    the boundary, and the knot's drop strikes it (found by a reviewer: the plan failed its
+    own audit). Such pieces keep their travel: the plan is clean, and it has travels that
+    come down where they left between two strokes in one direction."""
+    import trimesh
+    import yaml
+
+    from arxeld.job import load_job
+    from arxeld.pipeline import run
+    from arxeld.pluginmanager import make_plugin_manager
+
+    trimesh.creation.box(extents=[24, 24, 24]).export(tmp_path / "box.stl")
+    profile = yaml.safe_load((ROOT / "profiles" / "anycubic-kossel.yaml").read_text())
+    profile["name"], profile["wire"]["knot_mm"] = "long-knot", 1.3
+    (tmp_path / "long-knot.yaml").write_text(yaml.safe_dump(profile))
+    job = {"mesh": "box.stl", "units": "mm", "resolution": 8, "profile": "long-knot.yaml",
+           "output": {"grid_json": False, "obj": False, "preview": False}}
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump(job))
+    report = run(load_job(tmp_path / "job.yaml"), make_plugin_manager(entry_points=False), tmp_path)
+    assert report["audit"]["collisions"] == 0 and report["audit"]["floating"] == 0
+    nowhere, straight = travels_to_where_they_left((tmp_path / "print.gcode").read_text(), load_profile(
+        tmp_path / "long-knot.yaml"))
+    assert straight > 0 and nowhere == straight
 
 
 def test_a_slab_that_goes_on_from_the_one_below_saves_its_lift():
@@ -179,7 +218,8 @@ def test_a_slab_that_goes_on_from_the_one_below_saves_its_lift():
     def walk(clearance: float) -> list[int]:
         inner = np.array([[0.0, 0.0], [0.0, 11.0 + 2 * clearance]])  # slab 0 is one order's
         inner[0, 1] = inner[1, 1] - 1.0
-        return turns._walk(inner, first, last, entry, exit_, np.zeros((2, 2), bool), clearance).tolist()
+        ends = turns.Ends(entry, exit_, clearance)
+        return turns._walk(inner, first, last, ends, np.zeros((2, 2), bool)).tolist()
 
     assert walk(0.0)[1] == 0
     assert walk(1.0)[1] == 1
@@ -199,35 +239,75 @@ def test_a_piece_out_of_place_moves_to_where_it_travels_least():
 
 
 def test_relocating_never_lengthens_and_ends_where_no_single_move_saves():
-    """``_relocate`` on random slabs of 3 to 8 pieces (some that go on from another), from a
-    start or none: a permutation that keeps the last piece last, never longer than the order
-    it was given, and where moving any one piece elsewhere saves nothing."""
+    """``_relocate`` on random slabs of 3 to 8 pieces (some that start where another ended),
+    from the piece before (the last, ``n``) or none: a
+    permutation that keeps the last piece last, never longer than the order it was given,
+    and where moving any one piece elsewhere saves nothing."""
     rng = np.random.default_rng(7)
 
-    def total(order, start, entry, exit_):
-        way_in = 0.0 if start is None else turns._travel(start[None], entry[order[:1]], 1.0)[0]
-        return way_in + turns._travel(exit_[order[:-1]], entry[order[1:]], 1.0).sum()
+    def total(order, start, ends):
+        way_in = 0.0 if start is None else ends.travel(np.array([start]), order[:1])[0]
+        return way_in + ends.travel(order[:-1], order[1:]).sum()
 
     moved = 0
     for trial in range(150):
         n = int(rng.integers(3, 9))
-        entry = rng.random((n, 3)) * 20
-        exit_ = entry + rng.normal(size=(n, 3))
+        entry = rng.random((n + 1, 3)) * 20
+        exit_ = entry + rng.normal(size=(n + 1, 3))
         if trial % 3 == 0:
             entry[2] = exit_[0]
-        start = None if trial % 2 else rng.random(3) * 20
+        ends = turns.Ends(entry, exit_, 1.0)
+        start = None if trial % 2 else n
         given = rng.permutation(n)
-        new = turns._relocate(given, start, entry, exit_, 1.0)
+        new = turns._relocate(given, start, ends)
         if new is None:
             new = given
         else:
             moved += 1
-            assert total(new, start, entry, exit_) < total(given, start, entry, exit_) - turns.GAIN_MM
+            assert total(new, start, ends) < total(given, start, ends) - turns.GAIN_MM
         assert sorted(new.tolist()) == list(range(n)) and new[-1] == given[-1]
         if new is not given:
-            best = total(new, start, entry, exit_)
+            best = total(new, start, ends)
             for i in range(n - 1):
                 for k in range(n - 1):
                     cand = np.insert(np.delete(new, i), k, new[i])
-                    assert total(cand, start, entry, exit_) > best - 1e-9, (trial, i, k)
+                    assert total(cand, start, ends) > best - 1e-9, (trial, i, k)
     assert moved > 50
+
+
+def test_a_travel_costs_its_step_and_both_lifts_unless_the_pieces_meet():
+    """``Ends.travel``: nothing from a piece's exit to an entry there, the step and both lifts
+    to one 0.1 mm away."""
+    entry = np.array([[0, 0, 0], [0, 0, 2], [0.1, 0, 2]], float)
+    exit_ = np.array([[0, 0, 2], [5, 0, 2], [3, 0, 2]], float)
+    ends = turns.Ends(entry, exit_, 1.0)
+    i, j = np.zeros(2, int), np.arange(1, 3)
+    assert ends.meet(i, j).tolist() == [True, False]
+    assert np.allclose(ends.travel(i, j), [0.0, 2.1])
+
+
+def joins_at(pieces: list) -> list[bool]:
+    """``joins.goes_on`` for polylines in print order, each starting where the one before
+    ended."""
+    near = np.array([False] + [True] * (len(pieces) - 1))
+    seg_n = np.array([len(p) - 1 for p in pieces])
+    return joins.goes_on(near, np.zeros(len(pieces), bool), seg_n, segments_of(pieces), NOZZLE).tolist()
+
+
+def test_a_post_goes_on_over_a_knot_within_the_joint_radius_only():
+    """A post rises to 2 mm, drops a knot and rises back, and the piece above rises on: the
+    audit reads the last rise and the next piece as one stroke from the knot's foot. A
+    knot of 0.6 mm leaves the post's top within ρ (1.2 mm) of that foot: it goes on. One of
+    1.3 mm leaves the top outside it, under the rising tip: it keeps its travel."""
+    for knot, goes in ((0.6, True), (1.3, False)):
+        below = [(0.0, 0.0, 0.0), (0.0, 0.0, 2.0), (0.0, 0.0, 2.0 - knot), (0.0, 0.0, 2.0)]
+        assert joins_at([below, post(0, 2, 4)]) == [False, goes], knot
+
+
+def test_a_stroke_over_a_joint_keeps_the_stroke_before_it_attached():
+    """A diagonal falls to 1 mm, a rise to 2 mm ends the piece and the next rises on: one
+    stroke from 1 mm, with the diagonal's points above its first millimetre outside ρ of its
+    foot but inside the cone. The audit exempts the stroke just before while the tip is
+    within ρ of its start, so this goes on."""
+    below = [(-3.0, 0.0, 4.0), (0.0, 0.0, 1.0), (0.0, 0.0, 2.0)]
+    assert joins_at([below, post(0, 2, 3)]) == [False, True]

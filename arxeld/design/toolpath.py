@@ -7,7 +7,7 @@ after another wherever nothing between them in slab order comes near, ``columns`
 elsewhere each slab in the order of the tours that travels least and prints, ``turns``), the
 object centred on the bed at the delta's origin with its lowest floor on the bed. Before
 each piece that does not go on from the one before (its column's, or a piece that starts
-where the one before ended, ``turns.goes_on``) the nozzle retracts (beyond the
+where the one before ended, ``joins``) the nozzle retracts (beyond the
 profile's minimum travel), rises, moves over and comes straight down: only
 ``clearance_mm`` off the exit and onto the entry where the straight move between clears
 what is printed (``travel.heights``), else above everything printed so far. The solver
@@ -25,7 +25,7 @@ import numpy as np
 from ..gcode import text
 from ..gcode.replay import replay
 from ..geometry.nozzle import PLAN_MARGIN_MM, Nozzle
-from . import columns, travel, turns
+from . import columns, joins, travel, turns
 from .grammar import KINDS
 from .solver import Layout, tour_ranks
 from .wire import BOTTOM, FLAT, LeafStrokes, Templates
@@ -75,7 +75,7 @@ class Pieces:
     joined: np.ndarray  # (k,) bool: the piece goes on from the one before (its column's, or it starts there), no travel
     columns: int = 0  # leaves printed as columns (their pieces one strand, ``columns``)
     turned: int = 0  # slabs printed in another order than the solver's (``turns``)
-    joins: int = 0  # pieces outside columns that go on from the piece before, with no travel
+    joins: int = 0  # pieces outside columns that go on from the piece before, with no travel (``joins``)
 
     @classmethod
     def of(cls, grid, profile) -> "Pieces":
@@ -134,9 +134,10 @@ class Pieces:
         first_pt, seg_n = path.first_pt, path.seg_n
         del floor_p, slab_p
         entry, exit_ = st.points[first_pt] + offset, st.points[first_pt + seg_n] + offset
-        # Where a piece starts at the exit before it, the strand goes on: no travel, whose
-        # moves would only lift off that point and come down onto it (fewer moves meet less).
-        on = turns.goes_on(entry, exit_) & ~path.joined
+        # Where a piece starts at the exit before it, the strand may go on with no travel (``joins``).
+        near = np.zeros(k, bool)
+        near[1:] = turns.Ends(entry, exit_, clearance).meet(np.arange(k - 1), np.arange(1, k))
+        on = joins.goes_on(near, path.joined, seg_n, path.segments, nozzle)
         path.joins, path.joined = int(on.sum()), path.joined | on
         # The highest and lowest stroke end of each piece, a batch of pieces at a time.
         top, low = np.empty(k), np.empty(k)

@@ -24,8 +24,8 @@ planner's margin and the strand (as the solver checks strokes):
 The orders are chosen for the whole path at once: per slab, the order such that the path
 travels least, over each slab's own steps and the step from where the slab before ended
 (straight lines from each exit to the next entry, each with the lift off the exit and
-down onto the entry, but for a step of no length, where the strand goes on:
-``goes_on``), the solver's order counted ``GAIN_MM`` less in every slab. So a slab may
+down onto the entry, but for a step of no length, where the strand may go on:
+``joins``), the solver's order counted ``GAIN_MM`` less in every slab. So a slab may
 start with the leaf the slab below ended on, whose piece goes on upward with no travel,
 and may end where the slab above is best started. Only chosen orders are
 checked; one that fails is struck off for its slab and the walk is made again. Then each
@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -69,7 +70,8 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
         return np.arange(k), 0
     bounds = np.flatnonzero(np.concatenate([[True], slab[1:] != slab[:-1], [True]]))
     lo, hi = bounds[:-1], bounds[1:]
-    entry, exit_ = _ends(segments, k)
+    ends = Ends.of(segments, k, clearance_mm)
+    entry = ends.entry
     slab_of = np.repeat(np.arange(len(lo)), hi - lo)
     others = [lambda t=t: key(t) for t in range(tours)] + [lambda: _round(entry, slab_of, lo)]
 
@@ -84,12 +86,12 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
     first, last = np.empty((n_opt, len(lo)), np.int64), np.empty((n_opt, len(lo)), np.int64)
     for o in range(n_opt):  # one permutation held at a time
         perm = option(o)
-        inner[o], first[o], last[o] = _inner(perm, lo, entry, exit_, clearance_mm), perm[lo], perm[hi - 1]
+        inner[o], first[o], last[o] = _inner(perm, lo, ends), perm[lo], perm[hi - 1]
     below = math.ceil(nozzle.joint_radius / pitch_mm) + 1  # slabs whose material may support an entry
     struck = np.zeros((n_opt, len(lo)), bool)  # orders found not to print
     checked = np.zeros_like(struck)
     while True:
-        chosen = _walk(inner, first, last, entry, exit_, struck, clearance_mm)
+        chosen = _walk(inner, first, last, ends, struck)
         todo = np.flatnonzero((chosen > 0) & ~checked[chosen, np.arange(len(lo))])
         if len(todo) == 0:
             break
@@ -109,8 +111,7 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
     turned = chosen > 0
     for s in np.flatnonzero((hi - lo >= 3) & (hi - lo <= POLISH_MAX)):
         a, b = lo[s], hi[s]
-        start = exit_[by[a - 1]] if s else None
-        better = _relocate(by[a:b], start, entry, exit_, clearance_mm)
+        better = _relocate(by[a:b], by[a - 1] if s else None, ends)
         if better is not None:
             when = np.empty(b - a)
             when[better - a] = np.arange(b - a)
@@ -119,14 +120,35 @@ def order(slab: np.ndarray, key: Callable[[int], np.ndarray], tours: int, segmen
     return by, int(turned.sum())
 
 
-def _ends(segments: Segments, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each piece's entry (its first segment's start) and exit (its last segment's end)."""
-    entry, exit_ = np.empty((k, 3)), np.empty((k, 3))
-    for p0 in range(0, k, PIECES_PER_BATCH):
-        a, b, piece = segments(p0, min(p0 + PIECES_PER_BATCH, k))
-        first, last = strand_ends(piece)
-        entry[piece[first]], exit_[piece[last]] = a[first], b[last]
-    return entry, exit_
+@dataclass
+class Ends:
+    """Each piece's entry and exit: what the travel from one piece to another costs."""
+
+    entry: np.ndarray  # (k, 3) its first segment's start
+    exit_: np.ndarray  # (k, 3) its last segment's end
+    clearance_mm: float  # how far a travel lifts off its exit and comes down onto its entry
+
+    @classmethod
+    def of(cls, segments: Segments, k: int, clearance_mm: float) -> "Ends":
+        """The ends of pieces 0 .. k - 1, read from ``segments`` a batch at a time."""
+        e = cls(np.empty((k, 3)), np.empty((k, 3)), clearance_mm)
+        for p0 in range(0, k, PIECES_PER_BATCH):
+            a, b, piece = segments(p0, min(p0 + PIECES_PER_BATCH, k))
+            first, last = strand_ends(piece)
+            e.entry[piece[first]], e.exit_[piece[last]] = a[first], b[last]
+        return e
+
+    def meet(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Whether piece ``j`` starts where piece ``i`` ended (per pair, ``JOIN_MM``): there
+        it may go on with no travel (``joins``)."""
+        return np.linalg.norm(self.entry[j] - self.exit_[i], axis=1) < JOIN_MM
+
+    def travel(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """The travel from the exit of each piece ``i`` to the entry of ``j``: the straight
+        step, and the lift off and down again, or nothing where the two meet (most go on:
+        ``joins``)."""
+        d = np.linalg.norm(self.entry[j] - self.exit_[i], axis=1)
+        return np.where(d < JOIN_MM, 0.0, d + 2 * self.clearance_mm)
 
 
 def _round(entry: np.ndarray, slab_of: np.ndarray, lo: np.ndarray) -> np.ndarray:
@@ -143,31 +165,15 @@ def _backwards(perm: np.ndarray, lo: np.ndarray, hi: np.ndarray, slab_of: np.nda
     return perm[lo[slab_of] + hi[slab_of] - 1 - np.arange(len(perm))]
 
 
-def goes_on(entry: np.ndarray, exit_: np.ndarray) -> np.ndarray:
-    """Whether each piece starts where the one before it ended (``entry[p]`` against
-    ``exit_[p - 1]``; piece 0 does not): there the strand goes on with no travel, which
-    would only lift off the point and come down onto it again."""
-    on = np.zeros(len(entry), bool)
-    on[1:] = np.linalg.norm(entry[1:] - exit_[:-1], axis=1) < JOIN_MM
-    return on
-
-
-def _travel(a: np.ndarray, b: np.ndarray, clearance_mm: float) -> np.ndarray:
-    """The travel from each of the points ``a`` to each of ``b``: the straight step, and
-    the lift off and down again, unless the strand goes on (``JOIN_MM``)."""
-    d = np.linalg.norm(b - a, axis=1)
-    return np.where(d < JOIN_MM, 0.0, d + 2 * clearance_mm)
-
-
-def _inner(perm: np.ndarray, lo: np.ndarray, entry: np.ndarray, exit_: np.ndarray, clearance_mm: float) -> np.ndarray:
+def _inner(perm: np.ndarray, lo: np.ndarray, ends: Ends) -> np.ndarray:
     """Per slab, the travels from each exit to the next entry in the order ``perm``."""
     step = np.zeros(len(perm))
-    step[1:] = _travel(exit_[perm[:-1]], entry[perm[1:]], clearance_mm)
+    step[1:] = ends.travel(perm[:-1], perm[1:])
     step[lo] = 0.0  # no step inside a slab leads to its first piece
     return np.add.reduceat(step, lo)
 
 
-def _walk(inner, first, last, entry, exit_, struck, clearance_mm: float) -> np.ndarray:
+def _walk(inner, first, last, ends: Ends, struck) -> np.ndarray:
     """Per slab, the option it prints in: the options that travel least over the whole path
     among those not struck off, each slab's own steps and the step from where the slab
     before ended (a shortest path through the slabs' options, slab by slab in print order:
@@ -179,8 +185,8 @@ def _walk(inner, first, last, entry, exit_, struck, clearance_mm: float) -> np.n
     total = own[:, 0].copy()  # the least travel up to each option of the slab
     came = np.zeros((n_opt, n), np.int64)  # the option of the slab before that it came from
     for s in range(1, n):
-        step = _travel(np.repeat(exit_[last[:, s - 1]], n_opt, axis=0), np.tile(entry[first[:, s]], (n_opt, 1)),
-                       clearance_mm).reshape(n_opt, n_opt)  # [option before, option here]
+        step = ends.travel(np.repeat(last[:, s - 1], n_opt), np.tile(first[:, s], n_opt)).reshape(n_opt, n_opt)
+        # [option before, option here]
         through = total[:, None] + step
         came[:, s] = np.argmin(through, axis=0)
         total = through[came[:, s], np.arange(n_opt)] + own[:, s]
@@ -191,16 +197,15 @@ def _walk(inner, first, last, entry, exit_, struck, clearance_mm: float) -> np.n
     return chosen
 
 
-def _relocate(order_: np.ndarray, start: np.ndarray | None, entry: np.ndarray, exit_: np.ndarray,
-              clearance_mm: float) -> np.ndarray | None:
+def _relocate(order_: np.ndarray, start: int | None, ends: Ends) -> np.ndarray | None:
     """``order_`` (one slab's pieces in print order) with pieces moved one at a time to
-    where each saves most travel (``_travel`` from ``start``, where the slab before ended,
-    and between the pieces), the last piece kept last so that the slab after it starts
+    where each saves most travel (``Ends.travel`` from ``start``, the piece the slab
+    before ended on, and between the pieces), the last piece kept last so that the slab after it starts
     where it did; None where that saves no more than ``GAIN_MM``. Each move is the best of
     all (piece, place) pairs, found at once from the slab's matrix of travels."""
     n = len(order_)
-    cost = _travel(exit_[order_].repeat(n, axis=0), np.tile(entry[order_], (n, 1)), clearance_mm).reshape(n, n)
-    head = np.zeros(n) if start is None else _travel(start[None], entry[order_], clearance_mm)
+    cost = ends.travel(order_.repeat(n), np.tile(order_, n)).reshape(n, n)
+    head = np.zeros(n) if start is None else ends.travel(np.full(n, start), order_)
     # Row 0 of ``step`` is the way in (the start to a piece), row u + 1 the way out of piece u.
     step = np.vstack([head, cost])
     o = np.arange(n)  # places in ``order_``

@@ -137,6 +137,15 @@ def sample_moves(starts: np.ndarray, ends: np.ndarray, step: float = STEP_MM, fi
     return Samples(points, move + first_move, starts[move], ends[move])
 
 
+def same_direction(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Whether each move of ``u`` and the one of ``v`` after it ((k, 3) each) run in one
+    direction: the audit reads two such moves as one stroke (``merge_collinear``)."""
+    with np.errstate(invalid="ignore"):  # a move to or from a position that is not a number is a stroke alone
+        unit_u = u / np.maximum(np.linalg.norm(u, axis=1), 1e-12)[:, None]
+        unit_v = v / np.maximum(np.linalg.norm(v, axis=1), 1e-12)[:, None]
+        return np.einsum("ij,ij->i", unit_v, unit_u) > 1 - 1e-9
+
+
 def merge_collinear(points: np.ndarray, extruding: np.ndarray | None = None) -> np.ndarray:
     """Indices of the vertices where a polyline's strokes begin and end.
 
@@ -145,9 +154,7 @@ def merge_collinear(points: np.ndarray, extruding: np.ndarray | None = None) -> 
     changes nothing the nozzle can hit.
     """
     seg = np.diff(points, axis=0)
-    with np.errstate(invalid="ignore"):  # a move to or from a position that is not a number is a stroke alone
-        unit = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
-        same = np.einsum("ij,ij->i", unit[1:], unit[:-1]) > 1 - 1e-9
+    same = same_direction(seg[:-1], seg[1:])
     if extruding is not None:
         same &= extruding[1:] == extruding[:-1]
     return np.concatenate([[0], np.flatnonzero(~same) + 1, [len(points) - 1]])
