@@ -140,7 +140,7 @@ M = [
   "    if len(across) == 0:\n        return on", "    if True:\n        return on",
   "tests/test_turns.py::test_a_post_goes_on_over_a_knot_within_the_joint_radius_only"),
  ("joins: no material near the joints", "arxeld/design/joins.py",
-  "        hit = cells[at] == key\n", "        hit = cells[at] == -key - 1\n",
+  "        hit = near(smp.points)\n", "        hit = near(smp.points) & False\n",
   "tests/test_turns.py::test_a_knot_taller_than_the_joint_radius_keeps_its_travel"),
  ("joins: the stroke before never attached", "arxeld/design/joins.py",
   "Samples(material, m_id, material, material), m_g.astype(np.float64), attached=attached)",

@@ -21,7 +21,6 @@ from ..geometry.nozzle import Nozzle, Samples, move_hits, sample_moves, strand_s
 from .travel import Segments
 
 PIECES_PER_BATCH = 16_384  # pieces whose segments are read at once
-_SPAN = 2 ** 20  # cells each way from the origin that a packed cell key holds (about 1 km)
 
 
 def goes_on(near: np.ndarray, joined: np.ndarray, seg_n: np.ndarray, segments: Segments, nozzle: Nozzle) -> np.ndarray:
@@ -83,27 +82,37 @@ def _read(segments: Segments, k: int, keep: np.ndarray) -> tuple[np.ndarray, np.
 
 def _near(segments: Segments, last: int, first_seg: np.ndarray, joints: np.ndarray,
           radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """The points sampled along the segments of pieces 0 .. ``last`` that lie in a cube of
-    ``radius`` cells round a joint (all within ``radius`` of one, and some farther), and
-    each one's segment's place in the whole path; a batch of pieces at a time."""
-    cells = np.unique(_key(np.floor(joints / radius).astype(np.int64)[:, None, :] + _AROUND[None]).ravel())
+    """The points sampled along the segments of pieces 0 .. ``last`` that may lie within
+    ``radius`` of a joint (all that do, and some farther), and each one's segment's place in
+    the whole path; a batch of pieces at a time. A grid of cells twice ``radius`` wide marks
+    the joints' cells and their neighbours: a point within ``radius`` of a joint lies in
+    one, and so does the midpoint of a segment no longer than ``2 radius`` with such a
+    point, so only those segments and the longer ones are sampled."""
+    cell = 2 * radius
+    lo = joints.min(axis=0) - cell
+    cells = np.floor((joints - lo) / cell).astype(np.int64)
+    marked = np.zeros(tuple(cells.max(axis=0) + 2), bool)
+    for d in _AROUND:
+        marked[tuple((cells + d).T)] = True
+
+    def near(p: np.ndarray) -> np.ndarray:
+        """Whether points (n, 3) lie in a marked cell."""
+        c = np.floor((p - lo) / cell)
+        inside = np.all((c >= 0) & (c < marked.shape), axis=1)
+        out = np.zeros(len(p), bool)
+        out[inside] = marked[tuple(c[inside].astype(np.int64).T)]
+        return out
+
     points, place = [], []
     for p0 in range(0, last + 1, PIECES_PER_BATCH):
         a, b, piece = segments(p0, min(p0 + PIECES_PER_BATCH, last + 1))
-        smp = sample_moves(a, b)
-        key = _key(np.floor(smp.points / radius).astype(np.int64))
-        at = np.minimum(np.searchsorted(cells, key), len(cells) - 1)
-        hit = cells[at] == key
-        seg = smp.move[hit]
+        seg = np.flatnonzero(near((a + b) / 2) | (np.linalg.norm(b - a, axis=1) > cell))
+        smp = sample_moves(a[seg], b[seg])
+        hit = near(smp.points)
+        seg = seg[smp.move[hit]]
         points.append(smp.points[hit])
         place.append(first_seg[piece[seg]] + seg - np.searchsorted(piece, piece[seg]))
     return np.concatenate(points), np.concatenate(place)
 
 
 _AROUND = np.stack(np.meshgrid(*(np.arange(-1, 2),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-
-
-def _key(cell: np.ndarray) -> np.ndarray:
-    """One whole number per cell (..., 3), clipped to ``_SPAN`` cells each way."""
-    c = np.clip(cell, -_SPAN + 1, _SPAN - 1) + _SPAN
-    return (c[..., 0] << 42) | (c[..., 1] << 21) | c[..., 2]
