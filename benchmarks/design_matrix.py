@@ -135,8 +135,8 @@ def plan(job_file: Path, out: Path, timeout: float) -> dict:
         timer.cancel()
     gcode = out / facts.PRINT_GCODE
     pitch = min((report.get("slabs") or {}).get("pitch_mm", {}).values(), default=None)
-    unjoined = not (report.get("path") or {}).get("columns")
-    figures = travel_per_printed_mm(gcode, job.profile, pitch if unjoined else None) if gcode.exists() else {}
+    slab_by_slab = not (report.get("path") or {}).get("columns")
+    figures = travel_per_printed_mm(gcode, job.profile, pitch if slab_by_slab else None) if gcode.exists() else {}
     return {"status": "planned", "report": report, "seconds": time.perf_counter() - t0, "travel": figures}
 
 
@@ -167,9 +167,10 @@ def slab_bound(rp, pitch_mm: float, clearance_mm: float, piece_lines: np.ndarray
     that much onto its entry, but for none where a piece starts at the exit before it and
     the strand goes on (``arxeld.design.turns.goes_on``).
 
-    A piece is a run of printing moves, cut where a ``; arxel`` comment opens a piece that
-    goes on from the one before (``piece_lines``: the lines those comments are on); its
-    slab is the one that holds its top (pieces never cross a slab boundary). Slab by slab,
+    A piece is a run of printing moves, cut where a ``; arxel`` comment opens another
+    (``piece_lines``: the lines of every such comment; a run holds several pieces where
+    they go on from each other); its slab is the one that holds its top (pieces never
+    cross a slab boundary). Slab by slab,
     every piece of a slab but one is entered from the exit of another piece of the same
     slab, at a cost at least the distance from the nearest such exit and the two lifts,
     unless that distance is nil; the one left out is the slab's dearest. A lower bound for
@@ -194,7 +195,7 @@ def slab_bound(rp, pitch_mm: float, clearance_mm: float, piece_lines: np.ndarray
             continue
         d, j = cKDTree(exit_[mine]).query(entry[mine], k=2)
         nearest = np.where(j[:, 0] == np.arange(len(mine)), d[:, 1], d[:, 0])  # another piece's exit
-        cost = np.where(nearest < 1e-3, 0.0, nearest + 2 * clearance_mm)
+        cost = np.where(nearest < 1e-3, 0.0, nearest + 2 * clearance_mm)  # 1e-3: the text's decimals
         total += float(cost.sum() - cost.max())
     return total
 
