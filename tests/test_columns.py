@@ -80,6 +80,16 @@ def test_a_joined_strand_is_checked_as_the_audit_reads_it():
     assert knot(0.6) == [True]
 
 
+def test_a_knot_as_deep_as_the_joint_radius_once_written_is_no_column():
+    """The same at 16/3 mm with a knot of 0.9999 mm, just under ρ (1 mm): the post's top
+    lies within ρ of the knot's foot, but the G-code's 3 decimals put them 1.000 mm apart
+    (5.333 and 4.333), where the audit reads a strike (a reviewer's needle plan with a knot
+    of ρ failed its own audit so), so the check keeps ``TEXT_MM`` off the ball."""
+    top = 16 / 3
+    below = [(0.0, 0.0, 0.0), (0.0, 0.0, top), (0.0, 0.0, top - 0.9999), (0.0, 0.0, top)]
+    assert decide([(0, below), (0, post(0, top, top + 2))]) == [False]
+
+
 def test_a_joined_stroke_stays_attached_to_the_stroke_it_leaves():
     """X's strand comes down a diagonal to (0, 0, 1.4) and rises from there through its slab
     boundary: the joined rise starts where the diagonal's strand leaves the tip, which the

@@ -177,13 +177,9 @@ def test_no_travel_lifts_off_a_point_only_to_come_down_onto_it(ulna_stock):
         assert nowhere == straight, f"{nowhere - straight} travels go nowhere"
 
 
-def test_a_knot_taller_than_the_joint_radius_keeps_its_travel(tmp_path):
-    """A knot of 1.3 mm, more than ρ (1.2 mm), on a 24 mm box at R = 8: each post's knot
-    rises straight to the slab boundary and the piece above rises straight on from it. As
-    one strand the audit reads one stroke there, which no longer exempts the ball of ρ round
-    the boundary, and the knot's drop strikes it (found by a reviewer: the plan failed its
-    own audit). Such pieces keep their travel: the plan is clean, and it has travels that
-    come down where they left between two strokes in one direction."""
+def plan_box(tmp_path, base: str, changes: dict, resolution: float, size: float = 24.0):
+    """A cube of ``size`` mm at ``resolution`` on a copy of profile ``base`` with ``changes``
+    (section: {key: value}); (report, G-code text, profile)."""
     import trimesh
     import yaml
 
@@ -191,17 +187,33 @@ def test_a_knot_taller_than_the_joint_radius_keeps_its_travel(tmp_path):
     from arxeld.pipeline import run
     from arxeld.pluginmanager import make_plugin_manager
 
-    trimesh.creation.box(extents=[24, 24, 24]).export(tmp_path / "box.stl")
-    profile = yaml.safe_load((ROOT / "profiles" / "anycubic-kossel.yaml").read_text())
-    profile["name"], profile["wire"]["knot_mm"] = "long-knot", 1.3
-    (tmp_path / "long-knot.yaml").write_text(yaml.safe_dump(profile))
-    job = {"mesh": "box.stl", "units": "mm", "resolution": 8, "profile": "long-knot.yaml",
+    trimesh.creation.box(extents=[size] * 3).export(tmp_path / "box.stl")
+    profile = yaml.safe_load((ROOT / "profiles" / f"{base}.yaml").read_text())
+    profile["name"] = "changed"
+    for section, values in changes.items():
+        profile[section].update(values)
+    (tmp_path / "changed.yaml").write_text(yaml.safe_dump(profile))
+    job = {"mesh": "box.stl", "units": "mm", "resolution": resolution, "profile": "changed.yaml",
            "output": {"grid_json": False, "obj": False, "preview": False}}
     (tmp_path / "job.yaml").write_text(yaml.safe_dump(job))
     report = run(load_job(tmp_path / "job.yaml"), make_plugin_manager(entry_points=False), tmp_path)
+    return report, (tmp_path / "print.gcode").read_text(), load_profile(tmp_path / "changed.yaml")
+
+
+@pytest.mark.parametrize("changes", [{"wire": {"knot_mm": 1.3}}, {"nozzle": {"joint_radius_mm": 0.6}}],
+                         ids=["knot over rho", "knot at rho"])
+def test_a_knot_as_deep_as_the_joint_radius_keeps_its_travel(tmp_path, changes):
+    """A knot of 1.3 mm, more than ρ (1.2 mm), or of 0.6 mm with ρ = 0.6 mm, on a 24 mm box
+    at R = 8: each post's knot rises straight to the slab boundary and the piece above
+    rises straight on from it. As one strand the audit reads one stroke there, which no
+    longer exempts the ball of ρ round the boundary, and the post's top, ρ or more above the
+    knot's foot, strikes (found by two reviewers: the plans failed their own audit; at ρ
+    exactly, the planner's unrounded numbers put the top just inside ρ, the G-code's 3
+    decimals just outside). Such pieces keep their travel: the plan is clean, and it has
+    travels that come down where they left between two strokes in one direction."""
+    report, text, profile = plan_box(tmp_path, "anycubic-kossel", changes, 8)
     assert report["audit"]["collisions"] == 0 and report["audit"]["floating"] == 0
-    nowhere, straight = travels_to_where_they_left((tmp_path / "print.gcode").read_text(), load_profile(
-        tmp_path / "long-knot.yaml"))
+    nowhere, straight = travels_to_where_they_left(text, profile)
     assert straight > 0 and nowhere == straight
 
 
@@ -295,13 +307,16 @@ def joins_at(pieces: list) -> list[bool]:
 
 
 def test_a_post_goes_on_over_a_knot_within_the_joint_radius_only():
-    """A post rises to 2 mm, drops a knot and rises back, and the piece above rises on: the
-    audit reads the last rise and the next piece as one stroke from the knot's foot. A
+    """A post rises to 16/3 mm, drops a knot and rises back, and the piece above rises on:
+    the audit reads the last rise and the next piece as one stroke from the knot's foot. A
     knot of 0.6 mm leaves the post's top within ρ (1.2 mm) of that foot: it goes on. One of
-    1.3 mm leaves the top outside it, under the rising tip: it keeps its travel."""
-    for knot, goes in ((0.6, True), (1.3, False)):
-        below = [(0.0, 0.0, 0.0), (0.0, 0.0, 2.0), (0.0, 0.0, 2.0 - knot), (0.0, 0.0, 2.0)]
-        assert joins_at([below, post(0, 2, 4)]) == [False, goes], knot
+    1.3 mm leaves the top outside it, under the rising tip, and so does one of 1.1999 mm
+    once written: the G-code's 3 decimals put the top and the foot 1.200 mm apart (5.333
+    and 4.133). They keep their travel."""
+    top = 16 / 3
+    for knot, goes in ((0.6, True), (1.3, False), (1.1999, False)):
+        below = [(0.0, 0.0, 0.0), (0.0, 0.0, top), (0.0, 0.0, top - knot), (0.0, 0.0, top)]
+        assert joins_at([below, post(0, top, top + 2)]) == [False, goes], knot
 
 
 def test_a_stroke_over_a_joint_keeps_the_stroke_before_it_attached():

@@ -115,7 +115,8 @@ def _joins(a, b, piece, leaf, local, first, nozzle, multi, struck) -> None:
     after = np.zeros(len(lo), bool)
     after[1:] = s_leaf[1:] == s_leaf[:-1]  # a stroke goes on from the one before it in its leaf
     attached = np.where(after[joins], joins - 1, -1)
-    hit, _, q = move_hits(nozzle, s_a[joins], s_b[joins], joins.astype(np.float64), printed,
+    written = nozzle.as_written()  # the joints' balls as the rounded G-code keeps them
+    hit, _, q = move_hits(written, s_a[joins], s_b[joins], joins.astype(np.float64), printed,
                           own.move.astype(np.float64), attached=attached)
     mine = s_leaf[joins[hit]] == s_leaf[own.move[q]]
     struck[s_leaf[joins[hit[mine]]]] = True
@@ -126,6 +127,6 @@ def _joins(a, b, piece, leaf, local, first, nozzle, multi, struck) -> None:
     rest = sample_moves(a, b)
     p = piece[rest.move]
     when = np.where((local[p] > 0) & ~struck[leaf[p]], first[leaf[p]] + 0.5, p).astype(np.float64)
-    hit, _, _ = move_hits(nozzle, s_a[joins], s_b[joins], first[s_leaf[joins]].astype(np.float64),
+    hit, _, _ = move_hits(written, s_a[joins], s_b[joins], first[s_leaf[joins]].astype(np.float64),
                           Samples(rest.points, p, rest.points, rest.points), when)
     struck[s_leaf[joins[hit]]] = True

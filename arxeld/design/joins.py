@@ -59,7 +59,7 @@ def goes_on(near: np.ndarray, joined: np.ndarray, seg_n: np.ndarray, segments: S
     same_strand = np.zeros(len(lo), bool)
     same_strand[1:] = strand[sp[lo[1:]]] == strand[sp[hi[:-1]]]
     attached = np.where(same_strand[across], g[lo[np.maximum(across - 1, 0)]], -1)
-    hit, _, _ = move_hits(nozzle, sa[lo[across]], sb[hi[across]], g[lo[across]].astype(np.float64),
+    hit, _, _ = move_hits(nozzle.as_written(), sa[lo[across]], sb[hi[across]], g[lo[across]].astype(np.float64),
                           Samples(material, m_id, material, material), m_g.astype(np.float64), attached=attached)
     struck = across[np.unique(hit)]
     # Every new joint inside a stroke that strikes keeps its travel.

@@ -35,7 +35,7 @@ G-code, resampled and rounded by the audit, stays clean under the exact numbers.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -45,6 +45,7 @@ from . import kernel
 EPS_Z = 0.001  # mm: what "above" means where the strand has no width (tests of the bare model)
 STEP_MM = 0.25  # sampling step along moves
 PLAN_MARGIN_MM = 0.1  # extra tip radius while planning: covers sampling and the G-code's rounding
+TEXT_MM = 0.002  # how far the G-code's 3 decimals may move two points apart (√3 × 0.001, rounded up)
 SLACK_MM = 1e-6  # how much wider than the exact test the searches' windows are (as in _hits.c)
 MAX_STEPS = 400_000  # samples of one move at most (100 km at STEP_MM): a far position is already a finding
 SLICE_MM = 1.6  # height of the slices of the cone that hit_pairs searches one at a time (measured: 1 to 4 mm alike)
@@ -67,6 +68,13 @@ class Nozzle:
                    cone_length=n.cone_length_mm, joint_radius=n.joint_radius_mm,
                    strand=profile.wire.line_width_mm / 2,
                    head=tuple((float(x), float(y)) for x, y in n.head_polygon_mm))
+
+    def as_written(self) -> "Nozzle":
+        """This model with the ball of ρ that a stroke's ends exempt shrunk by ``TEXT_MM``:
+        for a check of planned strokes that must hold in the written G-code, where a point
+        just inside ρ of a stroke's end may land just outside it (a knot exactly ρ deep
+        passed the planner's check and failed the audit: found by a reviewer)."""
+        return replace(self, joint_radius=self.joint_radius - TEXT_MM)
 
     @property
     def reach(self) -> float:
