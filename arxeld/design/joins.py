@@ -10,7 +10,11 @@ profile with a 1.3 mm knot, whose plans failed their own audit). Only material w
 a joint can be met by the joined stroke and not by the two apart, so a joint inside such a
 stroke is kept only where the stroke, read as the audit reads it (its time, the stroke
 before it still attached near its start), meets nothing printed before it within ρ of its
-joints; elsewhere the piece keeps its travel. ``columns`` checks its own joins alike.
+joints, the ball shrunk by what the G-code's rounding may move a point (``Nozzle.as_written``:
+a knot exactly ρ deep failed the audit too); elsewhere the piece keeps its travel.
+``columns`` checks its own joins alike. The check holds the segments of every strand with
+a new joint, and the printed points near the joints, at once: few in large plans (107 joints
+at 10^5 arxels), a whole path's segments only where every piece joins.
 """
 
 from __future__ import annotations

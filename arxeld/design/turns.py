@@ -27,13 +27,13 @@ travels least, over each slab's own steps and the step from where the slab befor
 down onto the entry, but for a step of no length, where the strand may go on:
 ``joins``), the solver's order counted ``GAIN_MM`` less in every slab. So a slab may
 start with the leaf the slab below ended on, whose piece goes on upward with no travel,
-and may end where the slab above is best started. Only chosen orders are
-checked; one that fails is struck off for its slab and the walk is made again. Then each
-slab of at most ``POLISH_MAX`` pieces is polished: pieces move one at a time to where each
-saves most (``_relocate``), its last piece kept last so the slab after it still starts
-where the walk had it, and the polished order is taken where it saves more than
-``GAIN_MM`` and prints. Each check is the audit's search (``nozzle.move_hits``,
-``nozzle.supported_starts``) over the slab's pieces alone.
+and may end where the slab above is best started. Only chosen orders are checked; one
+that fails is struck off for its slab and the walk is made again. Then each slab of at
+most ``POLISH_MAX`` pieces is polished: pieces move one at a time to where each saves most
+(``_relocate``), its last piece kept last so the slab after it still starts where the walk
+had it, and the polished order is taken where it saves more than ``GAIN_MM`` and prints.
+Each check is the audit's search (``nozzle.move_hits``, ``nozzle.supported_starts``) over
+the slab's pieces alone.
 """
 
 from __future__ import annotations
@@ -148,7 +148,7 @@ class Ends:
         step, and the lift off and down again, or nothing where the two meet (most go on:
         ``joins``)."""
         d = np.linalg.norm(self.entry[j] - self.exit_[i], axis=1)
-        return np.where(d < JOIN_MM, 0.0, d + 2 * self.clearance_mm)
+        return np.where(self.meet(i, j), 0.0, d + 2 * self.clearance_mm)
 
 
 def _round(entry: np.ndarray, slab_of: np.ndarray, lo: np.ndarray) -> np.ndarray:
@@ -200,9 +200,10 @@ def _walk(inner, first, last, ends: Ends, struck) -> np.ndarray:
 def _relocate(order_: np.ndarray, start: int | None, ends: Ends) -> np.ndarray | None:
     """``order_`` (one slab's pieces in print order) with pieces moved one at a time to
     where each saves most travel (``Ends.travel`` from ``start``, the piece the slab
-    before ended on, and between the pieces), the last piece kept last so that the slab after it starts
-    where it did; None where that saves no more than ``GAIN_MM``. Each move is the best of
-    all (piece, place) pairs, found at once from the slab's matrix of travels."""
+    before ended on, and between the pieces), the last piece kept last so that the slab
+    after it starts where it did; None where that saves no more than ``GAIN_MM``. Each move
+    is the best of all (piece, place) pairs, found at once from the slab's matrix of
+    travels."""
     n = len(order_)
     cost = ends.travel(order_.repeat(n), np.tile(order_, n)).reshape(n, n)
     head = np.zeros(n) if start is None else ends.travel(np.full(n, start), order_)
