@@ -326,3 +326,13 @@ def test_a_stroke_over_a_joint_keeps_the_stroke_before_it_attached():
     within ρ of its start, so this goes on."""
     below = [(-3.0, 0.0, 4.0), (0.0, 0.0, 1.0), (0.0, 0.0, 2.0)]
     assert joins_at([below, post(0, 2, 3)]) == [False, True]
+
+
+def test_the_points_near_a_joint_are_all_found():
+    """``joins._near``: a 1.6 mm segment that ends 1.19 mm from a joint, its middle about 2 mm
+    away, is sampled and its end kept (the grid's cells are 2ρ wide, so a short segment
+    with a point within ρ has its middle in a joint's cell or a neighbour); a segment
+    farther than 2ρ + half its length is not sampled."""
+    segments = segments_of([[(-2.79, 0.0, 0.0), (-1.19, 0.0, 0.0)], [(5.0, 0.0, 0.0), (6.0, 0.0, 0.0)]])
+    points, place = joins._near(segments, 1, np.array([0, 1]), np.zeros((1, 3)), 1.2)
+    assert np.isclose(np.linalg.norm(points, axis=1).min(), 1.19) and set(place.tolist()) == {0}
