@@ -332,7 +332,16 @@ def test_the_points_near_a_joint_are_all_found():
     """``joins._near``: a 1.6 mm segment that ends 1.19 mm from a joint, its middle about 2 mm
     away, is sampled and its end kept (the grid's cells are 2ρ wide, so a short segment
     with a point within ρ has its middle in a joint's cell or a neighbour); a segment
-    farther than 2ρ + half its length is not sampled."""
+    farther than 2ρ + half its length is not sampled; one longer than 2ρ always is."""
     segments = segments_of([[(-2.79, 0.0, 0.0), (-1.19, 0.0, 0.0)], [(5.0, 0.0, 0.0), (6.0, 0.0, 0.0)]])
     points, place = joins._near(segments, 1, np.array([0, 1]), np.zeros((1, 3)), 1.2)
     assert np.isclose(np.linalg.norm(points, axis=1).min(), 1.19) and set(place.tolist()) == {0}
+    # A 5 mm segment, longer than 2ρ, whose middle lies outside the grid but whose end is
+    # 0.1 mm from the joint: sampled whole.
+    joint = np.array([[2.6, 0.0, 0.0]])
+    points, _ = joins._near(segments_of([[(-2.5, 0.0, 0.0), (2.5, 0.0, 0.0)]]), 0, np.array([0]), joint, 1.2)
+    assert np.isclose(np.linalg.norm(points - joint, axis=1).min(), 0.1)
+    # A short segment through a joint 5 mm out: its middle, not its half-difference, is near.
+    joint = np.array([[5.0, 0.0, 0.0]])
+    points, _ = joins._near(segments_of([[(3.9, 0.0, 0.0), (5.4, 0.0, 0.0)]]), 0, np.array([0]), joint, 1.2)
+    assert len(points) > 0
