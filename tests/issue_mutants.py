@@ -130,7 +130,7 @@ M = [
   "            if _prints(a, b, when, slab, segments, nozzle, below):", "            if True:",
   "tests/test_turns.py::test_a_piece_out_of_place_moves_to_where_it_travels_least"),
  ("turns: no piece relocated", "arxeld/design/turns.py",
-  "        better = _relocate(by[a:b], start, entry, exit_, clearance_mm)", "        better = None",
+  "        better = _relocate(by[a:b], by[a - 1] if s else None, ends)", "        better = None",
   "tests/test_turns.py::test_a_piece_out_of_place_moves_to_where_it_travels_least"),
  ("turns: a relocation counts the way out of the piece taken for its way in", "arxeld/design/turns.py",
   "gain = into[:-1] + cost[o[:-1], o[1:]] - step[before[:-1], o[1:]]",
