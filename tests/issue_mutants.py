@@ -141,7 +141,7 @@ M = [
   "tests/test_turns.py::test_a_post_goes_on_over_a_knot_within_the_joint_radius_only"),
  ("joins: no material near the joints", "arxeld/design/joins.py",
   "        hit = near(smp.points)\n", "        hit = near(smp.points) & False\n",
-  "tests/test_turns.py::test_a_knot_taller_than_the_joint_radius_keeps_its_travel"),
+  "tests/test_turns.py::test_a_knot_as_deep_as_the_joint_radius_keeps_its_travel"),
  ("joins: the stroke before never attached", "arxeld/design/joins.py",
   "Samples(material, m_id, material, material), m_g.astype(np.float64), attached=attached)",
   "Samples(material, m_id, material, material), m_g.astype(np.float64))",
@@ -173,4 +173,6 @@ for name, path, old, new, test, *env in M:
         f.write_text(src)
         if path.endswith(".c"):
             compile_c(path)
-    print(f"{'killed' if r.returncode else 'SURVIVED'}: {name} ({test.split('::')[1]})", flush=True)
+    # pytest's 4 and 5: the test named is not there, or collects nothing (not a kill)
+    status = "SURVIVED" if r.returncode == 0 else f"ERROR (pytest {r.returncode})" if r.returncode in (4, 5) else "killed"
+    print(f"{status}: {name} ({test.split('::')[1]})", flush=True)
