@@ -144,7 +144,8 @@ def travel_per_printed_mm(gcode: Path, profile, pitch_mm: float | None = None) -
     """Travel per printed mm over the whole file and over the print (first to last printed
     move), and, given the slab pitch, ``bound``: the least travel per printed mm over the
     print of any order that prints the same pieces slab by slab (see ``slab_bound``)."""
-    rp = Parser.for_profile(profile).parse(gcode.read_bytes())
+    data = gcode.read_bytes()
+    rp = Parser.for_profile(profile).parse(data)
     length = np.linalg.norm(np.diff(rp.points, axis=0), axis=1)
     ext = rp.extruding
     printed = float(length[ext].sum())
@@ -155,8 +156,8 @@ def travel_per_printed_mm(gcode: Path, profile, pitch_mm: float | None = None) -
     figures = {"whole": round(float(length[~ext].sum()) / printed, 3),
                "print": round(float(length[span][~ext[span]].sum()) / printed, 3)}
     if pitch_mm:
-        text = gcode.read_bytes().split(b"\n")
-        piece_lines = np.array([i + 1 for i, line in enumerate(text) if line.startswith(b"; arxel ")], np.int64)
+        piece_lines = np.array([i + 1 for i, line in enumerate(data.split(b"\n")) if line.startswith(b"; arxel ")],
+                               np.int64)
         figures["bound"] = round(slab_bound(rp, pitch_mm, profile.nozzle.clearance_mm, piece_lines) / printed, 3)
     return figures
 
@@ -165,15 +166,15 @@ def slab_bound(rp, pitch_mm: float, clearance_mm: float, piece_lines: np.ndarray
     """The least travel (mm) between the pieces of a replayed print that any order printing
     them slab by slab needs, each travel lifting ``clearance_mm`` off its exit and coming down
     that much onto its entry, but for none where a piece starts at the exit before it and
-    the strand goes on (``arxeld.design.turns.goes_on``).
+    the strand goes on (``arxeld.design.joins``).
 
     A piece is a run of printing moves, cut where a ``; arxel`` comment opens another
     (``piece_lines``: the lines of every such comment; a run holds several pieces where
     they go on from each other); its slab is the one that holds its top (pieces never
-    cross a slab boundary). Slab by slab,
-    every piece of a slab but one is entered from the exit of another piece of the same
-    slab, at a cost at least the distance from the nearest such exit and the two lifts,
-    unless that distance is nil; the one left out is the slab's dearest. A lower bound for
+    cross a slab boundary). Slab by slab, every piece of a slab but one is entered from the
+    exit of another piece of the same slab, at a cost at least the distance from the
+    nearest such exit and the two lifts, unless that distance is nil; the one left out is
+    the slab's dearest. A lower bound for
     every such order (the order the solver's relation tables take, and the turned slabs of
     ``arxeld.design.turns``), not for one that prints a leaf's pieces as one strand: the
     needle profile's columns are not slab by slab, so the bound is given only where no leaf

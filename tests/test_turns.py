@@ -177,9 +177,9 @@ def test_no_travel_lifts_off_a_point_only_to_come_down_onto_it(ulna_stock):
         assert nowhere == straight, f"{nowhere - straight} travels go nowhere"
 
 
-def plan_box(tmp_path, base: str, changes: dict, resolution: float, size: float = 24.0):
-    """A cube of ``size`` mm at ``resolution`` on a copy of profile ``base`` with ``changes``
-    (section: {key: value}); (report, G-code text, profile)."""
+def plan_box(tmp_path, changes: dict):
+    """A 24 mm cube at R = 8 on a copy of the stock profile with ``changes`` (section:
+    {key: value}); (report, G-code text, profile)."""
     import trimesh
     import yaml
 
@@ -187,13 +187,13 @@ def plan_box(tmp_path, base: str, changes: dict, resolution: float, size: float 
     from arxeld.pipeline import run
     from arxeld.pluginmanager import make_plugin_manager
 
-    trimesh.creation.box(extents=[size] * 3).export(tmp_path / "box.stl")
-    profile = yaml.safe_load((ROOT / "profiles" / f"{base}.yaml").read_text())
+    trimesh.creation.box(extents=[24.0] * 3).export(tmp_path / "box.stl")
+    profile = yaml.safe_load((ROOT / "profiles" / "anycubic-kossel.yaml").read_text())
     profile["name"] = "changed"
     for section, values in changes.items():
         profile[section].update(values)
     (tmp_path / "changed.yaml").write_text(yaml.safe_dump(profile))
-    job = {"mesh": "box.stl", "units": "mm", "resolution": resolution, "profile": "changed.yaml",
+    job = {"mesh": "box.stl", "units": "mm", "resolution": 8, "profile": "changed.yaml",
            "output": {"grid_json": False, "obj": False, "preview": False}}
     (tmp_path / "job.yaml").write_text(yaml.safe_dump(job))
     report = run(load_job(tmp_path / "job.yaml"), make_plugin_manager(entry_points=False), tmp_path)
@@ -211,7 +211,7 @@ def test_a_knot_as_deep_as_the_joint_radius_keeps_its_travel(tmp_path, changes):
     exactly, the planner's unrounded numbers put the top just inside ρ, the G-code's 3
     decimals just outside). Such pieces keep their travel: the plan is clean, and it has
     travels that come down where they left between two strokes in one direction."""
-    report, text, profile = plan_box(tmp_path, "anycubic-kossel", changes, 8)
+    report, text, profile = plan_box(tmp_path, changes)
     assert report["audit"]["collisions"] == 0 and report["audit"]["floating"] == 0
     nowhere, straight = travels_to_where_they_left(text, profile)
     assert straight > 0 and nowhere == straight

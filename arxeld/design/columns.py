@@ -2,8 +2,8 @@
 
 A floor prints slab by slab (``solver.Layout.pieces``): every leaf cut into pieces starts
 each of them after a travel (but where it starts at the exit just before it, ``joins``),
-which is most of a post floor's travel (a 4 mm post in slabs
-of 2 mm: two travels of an arxel edge each for 4 mm printed). A leaf may instead print its
+which is most of a post floor's travel (a 4 mm post in slabs of 2 mm: two travels of an
+arxel edge each for 4 mm printed). A leaf may instead print its
 pieces straight after its first one, as one continuous strand: a *column*. Its upper
 pieces then print earlier, before the pieces printed between them in slab order, which
 then print beside the column's full height. Every other pair of pieces keeps the order the

@@ -7,8 +7,8 @@ after another wherever nothing between them in slab order comes near, ``columns`
 elsewhere each slab in the order of the tours that travels least and prints, ``turns``), the
 object centred on the bed at the delta's origin with its lowest floor on the bed. Before
 each piece that does not go on from the one before (its column's, or a piece that starts
-where the one before ended, ``joins``) the nozzle retracts (beyond the
-profile's minimum travel), rises, moves over and comes straight down: only
+where the one before ended, ``joins``) the nozzle retracts (beyond the profile's minimum
+travel), rises, moves over and comes straight down: only
 ``clearance_mm`` off the exit and onto the entry where the straight move between clears
 what is printed (``travel.heights``), else above everything printed so far. The solver
 checked the piece's entry, the lowest point of that descent; the audit checks the whole
