@@ -2,6 +2,7 @@
 slab order strikes its upper pieces (``arxeld.design.columns``), and the plans they make."""
 
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -88,6 +89,15 @@ def test_a_knot_as_deep_as_the_joint_radius_once_written_is_no_column():
     top = 16 / 3
     below = [(0.0, 0.0, 0.0), (0.0, 0.0, top), (0.0, 0.0, top - 0.9999), (0.0, 0.0, top)]
     assert decide([(0, below), (0, post(0, top, top + 2))]) == [False]
+
+
+def test_the_written_ball_of_a_joint_radius_under_the_rounding_is_none():
+    """``Nozzle.as_written`` with ρ of 0 or 0.001 mm (a profile may give 0): no ball at all,
+    not one of the rounding's size (the searches square the radius)."""
+    nozzle = Nozzle.from_profile(NEEDLE)
+    for rho in (0.0, 0.001):
+        assert replace(nozzle, joint_radius=rho).as_written().joint_radius == 0.0
+    assert nozzle.as_written().joint_radius == pytest.approx(nozzle.joint_radius - 0.002)
 
 
 def test_a_joined_stroke_stays_attached_to_the_stroke_it_leaves():

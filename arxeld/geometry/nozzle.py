@@ -73,8 +73,9 @@ class Nozzle:
         """This model with the ball of ρ that a stroke's ends exempt shrunk by ``TEXT_MM``:
         for a check of planned strokes that must hold in the written G-code, where a point
         just inside ρ of a stroke's end may land just outside it (a knot exactly ρ deep
-        passed the planner's check and failed the audit: found by a reviewer)."""
-        return replace(self, joint_radius=self.joint_radius - TEXT_MM)
+        passed the planner's check and failed the audit: found by a reviewer). Never below
+        nothing: the searches square the radius, so a negative one would exempt a ball."""
+        return replace(self, joint_radius=max(self.joint_radius - TEXT_MM, 0.0))
 
     @property
     def reach(self) -> float:
